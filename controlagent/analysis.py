@@ -1,0 +1,698 @@
+"""The Python computation agent: the truth about a closed loop ``L = G K``.
+
+:func:`evaluate` reports stability, margins, crossovers, and step-response figures.
+
+* **Margins** come from the exact frequency response. Gain crossovers are the positive
+  real roots of ``|N(jw)|^2 - |D(jw)|^2`` (a polynomial, so none is missed near a lightly
+  damped resonance; a grid scan cross-checks); phase crossovers of a rational loop are
+  the roots of ``Im(N(jw) conj(D(jw)))``. With a delay the phase is ``arg L - w tau``
+  exactly, and its crossings of -180 deg (mod 360) are bracketed on the continuous
+  (unwrapped) phase and solved with Brent's method.
+* **Phase margin convention** (python-control's ``margin()``, used by the paper): each
+  crossover gives ``PM = 180 + arg L(jwc)`` wrapped into [-180, 180); the reported one is
+  the smallest in magnitude, with its sign. **Gain margin**: the smallest gain increase
+  that reaches -1, in dB, at the phase crossover where ``|L| < 1``; ``inf`` when no gain
+  increase destabilises. A gain *reduction* margin is reported separately.
+* **Step response** uses the exact modal expansion ``y(t) = y_ss + sum r_i exp(p_i t)``.
+  The bound ``|y - y_ss| <= sum |r_i| exp(Re(p_i) t)`` gives a horizon after which the
+  response provably stays inside the 2% band, so no slow mode (a PI tail) is cut off and
+  the settling time is found exactly (Brent on the last band exit), not on a grid.
+  Delays in the time domain use a Padé approximation (order ``pade_order``);
+  :func:`simulate_delayed_step` is an exact delayed simulation to compare against.
+* Unstable or non-settling designs get ``stable=False`` and ``None`` for time figures;
+  a NaN is never reported as a number.
+"""
+
+from __future__ import annotations
+
+import cmath
+import math
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+from scipy.optimize import brentq
+from threadpoolctl import threadpool_limits
+
+from controlagent.loopshape import Controller
+from controlagent.plant import Plant, _trim
+
+# Tiny eigenvalue problems run several times slower with threaded OpenBLAS on some
+# machines; pin BLAS to one thread for this process only (the user's shell is untouched).
+threadpool_limits(limits=1, user_api="blas")
+
+SETTLING_BAND = 0.02
+_INF = float("inf")
+_MAX_POINTS = 200_000
+
+
+@dataclass(frozen=True)
+class Performance:
+    """Everything the computation agent measured for one design.
+
+    Margins are in degrees / dB, frequencies in rad/s, times in s, overshoot in %.
+    ``None`` means "not defined for this design" (e.g. settling time of an unstable
+    loop); ``inf`` means "unbounded" (e.g. no phase crossover, hence infinite gain margin).
+    """
+
+    stable: bool
+    phase_margin: float
+    gain_margin: float
+    gain_crossover: float | None
+    phase_crossover: float | None
+    settling_time: float | None
+    overshoot: float | None
+    rise_time: float | None
+    steadystate_error: float | None
+    closed_loop_poles: tuple[complex, ...]
+    gain_margin_lower: float = -_INF
+    gain_crossovers: tuple[float, ...] = ()
+    phase_margins: tuple[float, ...] = ()
+    phase_crossovers: tuple[float, ...] = ()
+    time_model: str = "exact"
+    notes: tuple[str, ...] = field(default_factory=tuple)
+
+    def to_dict(self) -> dict[str, Any]:
+        """JSON-safe dict: ``inf`` becomes the string ``"inf"``, poles become ``[re, im]``."""
+        def num(x: float | None) -> float | str | None:
+            if x is None:
+                return None
+            if math.isinf(x):
+                return "inf" if x > 0 else "-inf"
+            return float(x)
+
+        return {
+            "stable": self.stable,
+            "phase_margin": num(self.phase_margin),
+            "gain_margin": num(self.gain_margin),
+            "gain_margin_lower": num(self.gain_margin_lower),
+            "gain_crossover": num(self.gain_crossover),
+            "phase_crossover": num(self.phase_crossover),
+            "settling_time": num(self.settling_time),
+            "overshoot": num(self.overshoot),
+            "rise_time": num(self.rise_time),
+            "steadystate_error": num(self.steadystate_error),
+            "closed_loop_poles": [[float(p.real), float(p.imag)] for p in self.closed_loop_poles],
+            "gain_crossovers": [float(w) for w in self.gain_crossovers],
+            "phase_margins": [float(p) for p in self.phase_margins],
+            "phase_crossovers": [float(w) for w in self.phase_crossovers],
+            "time_model": self.time_model,
+            "notes": list(self.notes),
+        }
+
+
+# --------------------------------------------------------------------------- polynomials
+
+def pade(delay: float, order: int) -> tuple[np.ndarray, np.ndarray]:
+    """Padé approximation of ``exp(-delay s)`` as (num, den), highest power first.
+
+    First order: ``(1 - 0.05 s)/(1 + 0.05 s)``, scaled to a monic denominator.
+
+    >>> n, d = pade(0.1, 1)
+    >>> n.tolist(), d.tolist()
+    ([-1.0, 20.0], [1.0, 20.0])
+    """
+    if order < 1:
+        raise ValueError("Padé order must be >= 1")
+    c = [math.factorial(2 * order - k) * math.factorial(order)
+         / (math.factorial(2 * order) * math.factorial(k) * math.factorial(order - k)) for k in range(order + 1)]
+    num = np.array([c[k] * (-delay) ** k for k in range(order, -1, -1)])
+    den = np.array([c[k] * delay ** k for k in range(order, -1, -1)])
+    return num / den[0], den / den[0]
+
+
+def _clean(p: np.ndarray, rel: float = 1e-14) -> np.ndarray:
+    """Zero coefficients negligible next to the largest one, then drop leading zeros."""
+    p = np.asarray(p, dtype=float)
+    big = np.max(np.abs(p)) if p.size else 0.0
+    return _trim(np.where(np.abs(p) < rel * big, 0.0, p))
+
+
+def _jw_poly(p: np.ndarray, scale: float) -> np.ndarray:
+    """Coefficients (highest first) of ``p(j scale x)`` as a complex polynomial in x."""
+    deg = len(p) - 1
+    powers = np.arange(deg, -1, -1)
+    return p * (1j * scale) ** powers
+
+
+def _real_positive_roots(poly: np.ndarray, rtol: float = 1e-3) -> np.ndarray:
+    """Candidate positive real roots (loosely: callers polish and verify each one)."""
+    poly = np.asarray(poly, dtype=float)
+    scale = np.max(np.abs(poly)) if poly.size else 0.0
+    if scale == 0:
+        return np.array([])
+    poly = _trim(np.where(np.abs(poly) < 1e-13 * scale, 0.0, poly))
+    if poly.size < 2:
+        return np.array([])
+    r = np.roots(poly)
+    keep = (np.abs(r.imag) <= rtol * np.abs(r)) & (r.real > 0)
+    return np.sort(r.real[keep])
+
+
+def _polish(f, x: float, lo: float, hi: float) -> float:
+    """Refine a root estimate of scalar f by secant steps; keep x if they do not converge."""
+    x0, x1 = x, x * (1 + 1e-7)
+    f0, f1 = f(x0), f(x1)
+    for _ in range(12):
+        if f1 == f0:
+            break
+        x2 = x1 - f1 * (x1 - x0) / (f1 - f0)
+        if not (lo < x2 < hi):
+            return x
+        x0, f0, x1 = x1, f1, x2
+        f1 = f(x1)
+        if abs(x1 - x0) <= 1e-14 * abs(x1):
+            break
+    return x1 if abs(f1) <= abs(f(x)) else x
+
+
+# --------------------------------------------------------------------------- frequency domain
+
+def _horner(coeffs: list[float], x: complex) -> complex:
+    acc = 0j
+    for c in coeffs:
+        acc = acc * x + c
+    return acc
+
+
+@dataclass(frozen=True)
+class _Loop:
+    num: np.ndarray
+    den: np.ndarray
+    delay: float
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "_n", [float(c) for c in self.num])
+        object.__setattr__(self, "_d", [float(c) for c in self.den])
+
+    def resp(self, w: float) -> complex:
+        jw = 1j * w
+        v = _horner(self._n, jw) / _horner(self._d, jw)  # type: ignore[attr-defined]
+        return v * cmath.exp(-jw * self.delay) if self.delay else v
+
+    def resp_vec(self, w: np.ndarray) -> np.ndarray:
+        jw = 1j * w
+        v = np.polyval(self.num, jw) / np.polyval(self.den, jw)
+        return v * np.exp(-jw * self.delay) if self.delay else v
+
+
+def _root_scale(p: np.ndarray) -> list[float]:
+    """Geometric mean of the nonzero roots' magnitudes, from the coefficients alone."""
+    nz = np.flatnonzero(p)
+    if nz.size < 2:
+        return []
+    deg = int(nz[-1] - nz[0])
+    return [abs(p[nz[-1]] / p[nz[0]]) ** (1.0 / deg)]
+
+
+def _freq_scale(loop: _Loop, extra: list[float]) -> tuple[float, float, float]:
+    """Characteristic frequency and a generous [lo, hi] scan range for the loop."""
+    mags = _root_scale(loop.num) + _root_scale(loop.den) + [w for w in extra if w > 0]
+    if loop.delay:
+        mags.append(1.0 / loop.delay)
+    if not mags:
+        mags = [1.0]
+    w0 = math.exp(sum(math.log(m) for m in mags) / len(mags))
+    return w0, min(mags) / 1e4, max(mags) * 1e4
+
+
+def gain_crossovers(loop: _Loop, w0: float, lo: float, hi: float) -> list[float]:
+    """Every positive w with |L(jw)| = 1 (delay does not change |L|)."""
+    n, d = _jw_poly(loop.num, w0), _jw_poly(loop.den, w0)
+    nn, dd = np.convolve(n, np.conj(n)).real, np.convolve(d, np.conj(d)).real
+    size = max(nn.size, dd.size)
+    p = np.pad(nn, (size - nn.size, 0)) - np.pad(dd, (size - dd.size, 0))
+    cands = [x * w0 for x in _real_positive_roots(p)]
+
+    def f(w: float) -> float:
+        return math.log(abs(loop.resp(w)))
+
+    found = [_polish(f, w, lo / 10, hi * 10) for w in cands]
+    grid = np.geomspace(min(lo, *(found or [lo])), max(hi, *(found or [hi])), 160)
+    vals = np.log(np.abs(loop.resp_vec(grid)))
+    for i in np.flatnonzero(np.sign(vals[:-1]) * np.sign(vals[1:]) < 0):
+        a, b = grid[i], grid[i + 1]
+        if not any(a <= w <= b for w in found):
+            found.append(brentq(f, a, b, xtol=1e-14 * a, rtol=1e-13))
+    return _dedupe([w for w in found if abs(f(w)) < 1e-6])
+
+
+class _Phase:
+    """Continuous (unwrapped) phase of L(jw) in rad for w > 0, built factor by factor.
+
+    A left-half-plane root contributes ``arg(jw - r)``, a right-half-plane root
+    ``arg(r - jw) + pi``; both are continuous in w, so only roots on the imaginary axis
+    make the phase jump, as they really do.
+    """
+
+    def __init__(self, loop: _Loop):
+        zeros = np.roots(loop.num) if len(loop.num) > 1 else np.array([], dtype=complex)
+        poles = np.roots(loop.den) if len(loop.den) > 1 else np.array([], dtype=complex)
+        self.roots = np.concatenate([zeros, poles]).astype(complex)
+        self.signs = np.concatenate([np.ones(zeros.size), -np.ones(poles.size)])
+        self.lhp = self.roots.real <= 0
+        self.offset = 0.0 if loop.num[0] / loop.den[0] > 0 else -math.pi
+        self.delay = loop.delay
+        self._items = list(zip(self.roots.tolist(), self.signs.tolist(), self.lhp.tolist()))
+
+    def vec(self, w: np.ndarray) -> np.ndarray:
+        jw = 1j * w[:, None]
+        r = self.roots[None, :]
+        ph = np.where(self.lhp, np.angle(jw - r), np.angle(r - jw) + np.pi)
+        return self.offset + ph @ self.signs - w * self.delay
+
+    def at(self, w: float) -> float:
+        jw = 1j * w
+        acc = self.offset - w * self.delay
+        for r, s, lhp in self._items:
+            acc += s * (cmath.phase(jw - r) if lhp else cmath.phase(r - jw) + math.pi)
+        return acc
+
+
+def phase_crossovers(loop: _Loop, w0: float, lo: float, hi: float) -> list[float]:
+    """Every positive w where arg L(jw) = -180 deg (mod 360)."""
+    if not loop.delay:
+        n, d = _jw_poly(loop.num, w0), _jw_poly(loop.den, w0)
+        q = np.convolve(n, np.conj(d)).imag
+        cands = [x * w0 for x in _real_positive_roots(q)]
+
+        def im(w: float) -> float:
+            v = loop.resp(w)
+            return v.imag / max(abs(v), 1e-300)
+
+        found = [_polish(im, w, lo / 10, hi * 10) for w in cands]
+        grid = np.geomspace(lo, hi, 160)
+        vals = loop.resp_vec(grid)
+        s = np.sign(vals.imag)
+        for i in np.flatnonzero(s[:-1] * s[1:] < 0):
+            a, b = grid[i], grid[i + 1]
+            if vals[i].real < 0 and not any(a <= w <= b for w in found):
+                found.append(brentq(im, a, b, xtol=1e-14 * a, rtol=1e-13))
+        return _dedupe([w for w in found if loop.resp(w).real < 0 and abs(im(w)) < 1e-6])
+    hi = max(hi, 8 * math.pi / loop.delay)
+    n_lin = int(min(20_000, math.ceil(hi * loop.delay / (math.pi / 4)))) + 2
+    grid = np.unique(np.concatenate([np.geomspace(lo, hi, 400), np.linspace(lo, hi, n_lin)]))
+    phase = _Phase(loop)
+    turns = (phase.vec(grid) + np.pi) / (2 * np.pi)
+    found: list[float] = []
+    for i in range(len(grid) - 1):
+        a, b = turns[i], turns[i + 1]
+        for m in range(math.ceil(min(a, b)), math.floor(max(a, b)) + 1):
+            if m == a or m == b:
+                if m == a:
+                    found.append(float(grid[i]))
+                continue
+            def g(w: float, m: int = m) -> float:
+                return (phase.at(w) + math.pi) / (2 * math.pi) - m
+            found.append(brentq(g, grid[i], grid[i + 1], xtol=1e-14 * grid[i], rtol=1e-13))
+    return _dedupe(found)
+
+
+def _dedupe(ws: list[float], rtol: float = 1e-7) -> list[float]:
+    out: list[float] = []
+    for w in sorted(ws):
+        if not out or w - out[-1] > rtol * w:
+            out.append(float(w))
+    return out
+
+
+def _wrap_pm(phase_deg: float) -> float:
+    """180 + phase wrapped into [-180, 180): python-control's margin convention."""
+    return (phase_deg % 360.0) - 180.0
+
+
+def margins(loop: _Loop, extra_freqs: list[float] | None = None) -> dict[str, Any]:
+    """Phase and gain margins with every crossover, from the exact frequency response."""
+    w0, lo, hi = _freq_scale(loop, extra_freqs or [])
+    wcs = gain_crossovers(loop, w0, lo, hi)
+    pms = [_wrap_pm(math.degrees(cmath.phase(loop.resp(w)))) for w in wcs]
+    if pms:
+        i = min(range(len(pms)), key=lambda k: abs(pms[k]))
+        pm, wc = pms[i], wcs[i]
+    else:
+        pm, wc = _INF, None
+    if loop.delay:
+        hi = max(10 * max(wcs, default=w0), 10 * w0)
+    wpcs = phase_crossovers(loop, w0, lo, hi)
+    gm, wpc, gm_low = _INF, None, -_INF
+    for w in wpcs:
+        mag = abs(loop.resp(w))
+        if mag == 0:
+            continue
+        db = -20 * math.log10(mag)
+        if mag < 1 and db < gm:
+            gm, wpc = db, w
+        elif mag > 1 and db > gm_low:
+            gm_low = db
+    return {"phase_margin": pm, "gain_crossover": wc, "gain_margin": gm, "phase_crossover": wpc,
+            "gain_margin_lower": gm_low, "gain_crossovers": tuple(wcs), "phase_margins": tuple(pms),
+            "phase_crossovers": tuple(wpcs)}
+
+
+# --------------------------------------------------------------------------- time domain
+
+@dataclass(frozen=True)
+class StepResponse:
+    """Closed-loop unit step response in modal form ``y(t) = y_ss + Re(sum r_i e^{p_i t})``."""
+
+    final_value: float
+    poles: np.ndarray
+    residues: np.ndarray
+
+    def __call__(self, t: np.ndarray | float) -> np.ndarray:
+        t = np.asarray(t, dtype=float)
+        modes = np.exp(np.multiply.outer(t, self.poles)) @ self.residues
+        return self.final_value + modes.real
+
+    def at(self, t: float) -> float:
+        """Scalar evaluation (fast path for root finding)."""
+        acc = 0j
+        for p, r in zip(self._p, self._r):  # type: ignore[attr-defined]
+            acc += r * cmath.exp(p * t)
+        return self.final_value + acc.real
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "_p", [complex(p) for p in self.poles])
+        object.__setattr__(self, "_r", [complex(r) for r in self.residues])
+
+    def horizon(self, band: float) -> float:
+        """Time after which ``|y - y_ss| < band`` is guaranteed by the modal bound."""
+        n = len(self.poles)
+        t = 0.0
+        for p, r in zip(self.poles, self.residues):
+            a = abs(r)
+            if a > 0 and 2 * n * a > band:
+                t = max(t, math.log(2 * n * a / band) / -p.real)
+        return t
+
+    def grid(self, t_end: float, min_points: int = 600) -> np.ndarray:
+        """Time grid on [0, t_end], fine enough for every mode while it still matters."""
+        band_amp = SETTLING_BAND * max(abs(self.final_value), 1e-300)
+        n = len(self.poles)
+        lives = []
+        for p, r in zip(self.poles, self.residues):
+            a = abs(r)
+            life = math.log(2 * n * a / band_amp) / -p.real if a > 0 and 2 * n * a > band_amp else 0.0
+            lives.append((min(life, t_end), 0.1 / max(abs(p), 1e-300)))
+        edges = sorted({0.0, t_end, *(life for life, _ in lives)})
+        pieces = [np.linspace(0.0, t_end, min_points)]
+        budget = _MAX_POINTS
+        for a, b in zip(edges[:-1], edges[1:]):
+            dts = [dt for life, dt in lives if life >= b]
+            if not dts or b <= a:
+                continue
+            count = min(budget, int(math.ceil((b - a) / min(dts))) + 1)
+            budget -= count
+            pieces.append(np.linspace(a, b, max(count, 2)))
+        return np.unique(np.concatenate(pieces))
+
+
+def _separate(poles: np.ndarray, rel: float = 1e-6) -> np.ndarray | None:
+    """Split (nearly) repeated poles by relative steps of ``rel``, keeping conjugate pairs.
+
+    A repeated pole makes the modal expansion singular; moving it by 1e-6 of its size
+    changes the response by about that fraction, far below the 2% band. Returns None
+    when no two poles are that close.
+    """
+    gaps = np.abs(poles[:, None] - poles[None, :])
+    np.fill_diagonal(gaps, np.inf)
+    if np.all(gaps >= rel * np.maximum(np.abs(poles)[:, None], 1e-12)):
+        return None
+    upper = [p for p in poles if p.imag >= 0]
+    out: list[complex] = []
+    for p in upper:
+        k = sum(1 for q in out if abs(q - p) < rel * max(abs(p), 1e-12))
+        out.append(complex(p) * (1 + rel * k) if k else complex(p))
+    return np.array(out + [q.conjugate() for q in out if q.imag > 0])
+
+
+def _step_response(num: np.ndarray, den: np.ndarray, poles: np.ndarray) -> StepResponse:
+    """Modal expansion of the unit step response of ``num/den`` at the given poles."""
+    y_ss = float(np.polyval(num, 0.0) / np.polyval(den, 0.0))
+    split = _separate(poles)
+    if split is not None:
+        den = np.real(np.poly(split)) * den[0]
+        poles = split
+    residues = np.polyval(num, poles) / (poles * np.polyval(np.polyder(den), poles))
+    return StepResponse(y_ss, poles, residues)
+
+
+def step_metrics(resp: StepResponse, band: float = SETTLING_BAND) -> dict[str, float | None]:
+    """Settling time (exact last exit from the band), overshoot (%) and 10-90% rise time."""
+    y_ss = resp.final_value
+    if y_ss == 0 or not math.isfinite(y_ss):
+        return {"settling_time": None, "overshoot": None, "rise_time": None}
+    band_amp = band * abs(y_ss)
+    t_end = max(resp.horizon(band_amp), 1e-12)
+    t = resp.grid(t_end)
+    y = resp(t)
+    err = np.abs(y - y_ss)
+    outside = np.flatnonzero(err > band_amp)
+    if outside.size == 0:
+        ts = 0.0
+    else:
+        k = outside[-1]
+        if k + 1 >= len(t):
+            ts = float(t[-1])
+        else:
+            def f(x: float) -> float:
+                return abs(resp.at(x) - y_ss) - band_amp
+            ts = brentq(f, t[k], t[k + 1], xtol=1e-13 * max(t[k + 1], 1e-300), rtol=1e-12)
+    sgn = 1.0 if y_ss > 0 else -1.0
+    ys = sgn * y
+    i = int(np.argmax(ys))
+    peak = ys[i]
+    if 0 < i < len(t) - 1:
+        peak = max(peak, _parabola_peak(t[i - 1:i + 2], ys[i - 1:i + 2]))
+    overshoot = max(0.0, (peak / abs(y_ss) - 1.0) * 100.0)
+    rise = None
+    lo_idx = np.flatnonzero(ys >= 0.1 * abs(y_ss))
+    hi_idx = np.flatnonzero(ys >= 0.9 * abs(y_ss))
+    if lo_idx.size and hi_idx.size:
+        rise = _cross_time(t, ys, lo_idx[0], 0.1 * abs(y_ss))
+        rise = _cross_time(t, ys, hi_idx[0], 0.9 * abs(y_ss)) - rise
+    return {"settling_time": float(ts), "overshoot": float(overshoot), "rise_time": None if rise is None else float(rise)}
+
+
+def _parabola_peak(t: np.ndarray, y: np.ndarray) -> float:
+    (t0, t1, t2), (y0, y1, y2) = t, y
+    d = (t0 - t1) * (t0 - t2) * (t1 - t2)
+    a = (t2 * (y1 - y0) + t1 * (y0 - y2) + t0 * (y2 - y1)) / d
+    b = (t2 * t2 * (y0 - y1) + t1 * t1 * (y2 - y0) + t0 * t0 * (y1 - y2)) / d
+    c = y0 - a * t0 * t0 - b * t0
+    if a >= 0:
+        return float(max(y))
+    tv = -b / (2 * a)
+    return float(a * tv * tv + b * tv + c) if t0 <= tv <= t2 else float(max(y))
+
+
+def _cross_time(t: np.ndarray, y: np.ndarray, i: int, level: float) -> float:
+    if i == 0:
+        return float(t[0])
+    t0, t1, y0, y1 = t[i - 1], t[i], y[i - 1], y[i]
+    return float(t0 + (level - y0) * (t1 - t0) / (y1 - y0)) if y1 != y0 else float(t1)
+
+
+def delay_rhp_roots(num: np.ndarray, den: np.ndarray, delay: float) -> int | None:
+    """Right-half-plane roots of ``den(s) + num(s) exp(-delay s)``, counted exactly.
+
+    The argument principle on the boundary of the half-disk ``Re s >= 0, |s| <= R``:
+    ``R`` is taken where ``|num/den| < 1/2`` on the arc, so no root lies outside (there
+    ``|den| > |num e^{-s delay}|``). The contour is sampled adaptively until every
+    step turns the phase by less than 30 degrees. Returns None for a neutral loop
+    (``|L(inf)| >= 1/2``), where no such R exists, or a root on the axis itself.
+    """
+    roots = [abs(r) for p in (num, den) if len(_trim(p)) > 1 for r in np.roots(_trim(p))]
+    radius = 4.0 * max([1.0, 4.0 / delay, *roots])
+    for _ in range(12):
+        theta = np.linspace(-np.pi / 2, np.pi / 2, 181)
+        arc = radius * np.exp(1j * theta)
+        if np.max(np.abs(np.polyval(num, arc) / np.polyval(den, arc))) < 0.5:
+            break
+        radius *= 4.0
+    else:
+        return None
+
+    def f(s: np.ndarray) -> np.ndarray:
+        return np.polyval(den, s) + np.polyval(num, s) * np.exp(-s * delay)
+
+    n_axis = int(min(200_000, 8 * radius * delay / np.pi + 300))
+    w = np.concatenate([-radius * np.geomspace(1, 1e-9, 120), np.linspace(-radius, radius, n_axis),
+                        radius * np.geomspace(1e-9, 1, 120)])
+    axis = 1j * np.unique(w)[::-1]
+    path = np.concatenate([radius * np.exp(1j * theta), axis])
+    vals = f(path)
+    for _ in range(30):
+        if np.any(vals == 0):
+            return None
+        steps = np.angle(vals[1:] / vals[:-1])
+        coarse = np.flatnonzero(np.abs(steps) > np.pi / 6)
+        if coarse.size == 0:
+            break
+        mids = (path[coarse] + path[coarse + 1]) / 2
+        path = np.insert(path, coarse + 1, mids)
+        vals = np.insert(vals, coarse + 1, f(mids))
+    else:
+        return None
+    turns = float(np.sum(np.angle(vals[1:] / vals[:-1])) + np.angle(vals[0] / vals[-1])) / (2 * np.pi)
+    count = round(turns)
+    return count if abs(turns - count) < 1e-3 else None
+
+
+# --------------------------------------------------------------------------- the evaluator
+
+def closed_loop(plant: Plant, controller: Controller, pade_order: int = 5) -> tuple[np.ndarray, np.ndarray, str]:
+    """Closed-loop ``T = L/(1+L)`` as (num, den); a delay is replaced by its Padé model."""
+    n = np.convolve(plant.num, controller.num)
+    d = np.convolve(plant.den, controller.den)
+    model = "exact"
+    if plant.delay:
+        pn, pd = pade(plant.delay, pade_order)
+        n, d = np.convolve(n, pn), np.convolve(d, pd)
+        model = f"pade-{pade_order}"
+    n, d = _clean(n), _clean(d)
+    size = max(n.size, d.size)
+    char = np.pad(d, (size - d.size, 0)) + np.pad(n, (size - n.size, 0))
+    return n, _clean(char), model
+
+
+def evaluate(
+    plant: Plant, controller: Controller, pade_order: int = 5, stability_margin: float = 0.0
+) -> Performance:
+    """Measure the unity-feedback loop of ``plant`` and ``controller``.
+
+    Parameters
+    ----------
+    pade_order : int
+        Order of the Padé model of a plant delay, used for closed-loop poles and the step
+        response (margins always use the exact delay).
+    stability_margin : float
+        Closed-loop poles must satisfy ``Re(p) < -stability_margin`` (the paper uses 0.01).
+
+    Examples
+    --------
+    First-order plant with a PI whose zero cancels the pole: ``L = 2/s``, so
+    PM = 90 deg, crossover 2 rad/s and Ts = ln(50)/2.
+
+    >>> from controlagent.plant import parse_plant
+    >>> perf = evaluate(parse_plant("1/(s+1)"), Controller.from_coeffs([2, 2], [1, 0]))
+    >>> round(perf.phase_margin, 6), round(perf.gain_crossover, 6), round(perf.settling_time, 6)
+    (90.0, 2.0, 1.956012)
+    """
+    loop = _Loop(_clean(np.convolve(plant.num, controller.num)), _clean(np.convolve(plant.den, controller.den)),
+                 plant.delay)
+    m = margins(loop, [controller.params.get("omega_L", 0.0)])
+    num, char, model = closed_loop(plant, controller, pade_order)
+    notes: list[str] = []
+    char_t = _trim(char)
+    if char_t.size < 2 or char_t.size < _trim(num).size:
+        notes.append("ill-posed loop: 1 + L(s) vanishes at infinite frequency")
+        return Performance(False, **_margin_fields(m), settling_time=None, overshoot=None, rise_time=None,
+                           steadystate_error=None, closed_loop_poles=(), time_model=model, notes=tuple(notes))
+    poles = np.roots(char_t)
+    stable = bool(np.all(poles.real < -stability_margin))
+    cl_poles = tuple(complex(p) for p in sorted(poles, key=lambda p: (p.real, p.imag)))
+    if plant.delay:
+        rhp = delay_rhp_roots(loop.num, loop.den, plant.delay)
+        if rhp is None:
+            stable = False
+            notes.append("the exact delayed loop has a root on (or too close to) the imaginary axis")
+        elif rhp > 0:
+            if stable:
+                notes.append(f"the Padé-{pade_order} model looks stable, but the exact delayed loop has "
+                             f"{rhp} right-half-plane root(s)")
+            stable = False
+        elif not stable:
+            notes.append(f"the exact delayed loop is stable but its Padé-{pade_order} model is not; "
+                         "raise --pade-order to get time-domain figures")
+            return Performance(True, **_margin_fields(m), settling_time=None, overshoot=None, rise_time=None,
+                               steadystate_error=None, closed_loop_poles=cl_poles, time_model=model,
+                               notes=tuple(notes))
+    if not stable:
+        worst = max(poles.real)
+        notes.append(f"closed loop unstable: a pole of the {model} model has real part {worst:.4g}")
+        return Performance(False, **_margin_fields(m), settling_time=None, overshoot=None, rise_time=None,
+                           steadystate_error=None, closed_loop_poles=cl_poles, time_model=model, notes=tuple(notes))
+    resp = _step_response(_pad_to(num, char_t.size), char_t, poles)
+    times = step_metrics(resp)
+    if times["settling_time"] is None:
+        notes.append("the closed loop has zero DC gain: the output does not follow a step")
+    l0 = _dc_loop_gain(loop)
+    sse = 0.0 if math.isinf(l0) else abs(1.0 / (1.0 + l0))
+    return Performance(True, **_margin_fields(m), **times, steadystate_error=float(sse),
+                       closed_loop_poles=cl_poles, time_model=model, notes=tuple(notes))
+
+
+def _pad_to(p: np.ndarray, size: int) -> np.ndarray:
+    p = _trim(p)
+    return np.concatenate([np.zeros(size - p.size), p])
+
+
+def step_response(plant: Plant, controller: Controller, pade_order: int = 5) -> StepResponse | None:
+    """Closed-loop unit step response in modal form, or None when the loop is unstable."""
+    num, char, _ = closed_loop(plant, controller, pade_order)
+    char = _trim(char)
+    if char.size < 2 or char.size < _trim(num).size:
+        return None
+    poles = np.roots(char)
+    if np.any(poles.real >= 0):
+        return None
+    return _step_response(_pad_to(num, char.size), char, poles)
+
+
+def _margin_fields(m: dict[str, Any]) -> dict[str, Any]:
+    return {k: m[k] for k in ("phase_margin", "gain_margin", "gain_crossover", "phase_crossover",
+                              "gain_margin_lower", "gain_crossovers", "phase_margins", "phase_crossovers")}
+
+
+def _dc_loop_gain(loop: _Loop) -> float:
+    """L(0) (real), or inf when L has a pole at the origin."""
+    d0, n0 = loop.den[-1], loop.num[-1]
+    if d0 == 0:
+        k = len(loop.den) - 1 - np.flatnonzero(loop.den)[-1]
+        kn = len(loop.num) - 1 - np.flatnonzero(loop.num)[-1]
+        return _INF if k > kn else (0.0 if kn > k else float(loop.num[len(loop.num) - 1 - kn] / loop.den[len(loop.den) - 1 - k]))
+    return float(n0 / d0)
+
+
+def simulate_delayed_step(
+    plant: Plant, controller: Controller, t_end: float, steps_per_delay: int = 200
+) -> tuple[np.ndarray, np.ndarray]:
+    """Exact-delay closed-loop step response by the method of steps (ZOH, dt = delay/m).
+
+    The plant input is the controller output delayed by exactly ``plant.delay``; both
+    blocks are discretised exactly (matrix exponential), so the only error is the hold
+    of the controller output over dt. Used to measure how far the Padé model is off.
+    """
+    from scipy.signal import cont2discrete, tf2ss
+
+    if plant.delay <= 0:
+        raise ValueError("simulate_delayed_step needs a plant with a delay")
+    dt = plant.delay / steps_per_delay
+    ag, bg, cg, dg, _ = cont2discrete(tf2ss(plant.num, plant.den), dt)
+    ak, bk, ck, dk, _ = cont2discrete(tf2ss(controller.num, controller.den), dt)
+    n = int(math.ceil(t_end / dt)) + 1
+    xg, xk = np.zeros(ag.shape[0]), np.zeros(ak.shape[0])
+    u_hist = np.zeros(n + steps_per_delay)
+    y = np.empty(n)
+    for i in range(n):
+        u_del = u_hist[i]
+        y[i] = (cg @ xg)[0] + dg[0, 0] * u_del
+        e = 1.0 - y[i]
+        u = (ck @ xk)[0] + dk[0, 0] * e
+        u_hist[i + steps_per_delay] = u
+        xg = ag @ xg + bg[:, 0] * u_del
+        xk = ak @ xk + bk[:, 0] * e
+    return np.arange(n) * dt, y
+
+
+def settling_time_of(t: np.ndarray, y: np.ndarray, final: float, band: float = SETTLING_BAND) -> float:
+    """Last time a sampled response is outside ``final ± band*|final|`` (linear interpolation)."""
+    err = np.abs(y - final) - band * abs(final)
+    out = np.flatnonzero(err > 0)
+    if out.size == 0:
+        return float(t[0])
+    k = out[-1]
+    if k + 1 >= len(t):
+        return _INF
+    return float(t[k] + err[k] * (t[k + 1] - t[k]) / (err[k] - err[k + 1]))

@@ -1,0 +1,158 @@
+"""The `controlagent` command line: a thin layer that parses, calls the library, prints.
+
+Heavy imports (matplotlib, llama.cpp, torch) happen inside the commands that need them,
+so `controlagent --help` starts fast.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import re
+import sys
+from pathlib import Path
+from typing import Any, Optional
+
+import typer
+
+from controlagent.cli_models import models_app
+from controlagent.errors import ControlAgentError
+
+app = typer.Typer(
+    help="Design and check feedback controllers with local LLM agents, offline.",
+    no_args_is_help=True,
+    add_completion=False,
+)
+app.add_typer(models_app, name="models")
+
+
+def fail(message: str, code: int = 2) -> None:
+    """Print a user-facing error to stderr and exit without a traceback."""
+    typer.echo(f"error: {message}", err=True)
+    raise typer.Exit(code)
+
+
+def parse_coeffs(text: str, name: str) -> list[float]:
+    """Coefficients typed as ``1,2,3``, ``1 2 3`` or ``[1, 2, 3]``."""
+    body = text.strip().strip("[]")
+    parts = [p for p in re.split(r"[,\s;]+", body) if p]
+    try:
+        return [float(p) for p in parts]
+    except ValueError:
+        fail(f"{name} must be a list of numbers like 1,2,3; got {text!r}")
+        raise
+
+
+def _fmt(x: Any, unit: str = "", digits: int = 4) -> str:
+    if x is None:
+        return "-"
+    if isinstance(x, bool):
+        return "yes" if x else "no"
+    if isinstance(x, float) and math.isinf(x):
+        return "inf"
+    return f"{x:.{digits}g}{unit}"
+
+
+def render_table(perf: Any, assessment: Any) -> str:
+    """Readable metrics table: measured value, requirement, verdict."""
+    rows = [
+        ("stable", _fmt(perf.stable), "stability"),
+        ("phase margin", _fmt(perf.phase_margin, " deg"), "phase_margin"),
+        ("gain margin", _fmt(perf.gain_margin, " dB"), "gain_margin"),
+        ("gain crossover", _fmt(perf.gain_crossover, " rad/s"), None),
+        ("phase crossover", _fmt(perf.phase_crossover, " rad/s"), None),
+        ("settling time (2%)", _fmt(perf.settling_time, " s"), "settling_time"),
+        ("overshoot", _fmt(perf.overshoot, " %"), "overshoot"),
+        ("rise time (10-90%)", _fmt(perf.rise_time, " s"), None),
+        ("steady-state error", _fmt(perf.steadystate_error), "steadystate_error"),
+    ]
+    lines = [f"{'metric':<20} {'measured':>18}  {'required':<22} verdict", "-" * 72]
+    for label, value, key in rows:
+        v = assessment.verdicts.get(key) if key else None
+        req = v.required if v else ""
+        verdict = ("PASS" if v.ok else "FAIL") if v else ""
+        lines.append(f"{label:<20} {value:>18}  {req:<22} {verdict}")
+    return "\n".join(lines)
+
+
+@app.command()
+def evaluate(
+    plant: str = typer.Argument(..., help='Plant, e.g. "19.95/(s+0.3897)", "num=[1] den=[1 2] delay=0.1" or JSON.'),
+    omega_l: Optional[float] = typer.Option(None, "--omega-l", help="Loop-shaping crossover target omega_L [rad/s]."),
+    beta_b: Optional[float] = typer.Option(None, "--beta-b", help="Integral boost shape beta_b (>= 0)."),
+    beta_l: Optional[float] = typer.Option(None, "--beta-l", help="Lead ratio beta_l (>= 1); adds the lead term."),
+    num: Optional[str] = typer.Option(None, "--num", help="Your own controller numerator, e.g. 1,2 (instead of the knobs)."),
+    den: Optional[str] = typer.Option(None, "--den", help="Your own controller denominator, e.g. 1,0."),
+    pm: float = typer.Option(..., "--pm", help="Minimum phase margin [deg]."),
+    ts: str = typer.Option(..., "--ts", help="Settling-time window MIN:MAX [s]."),
+    sse: Optional[float] = typer.Option(None, "--sse", help="Maximum steady-state error for a unit step."),
+    gm: Optional[float] = typer.Option(None, "--gm", help="Minimum gain margin [dB]."),
+    overshoot: Optional[float] = typer.Option(None, "--overshoot", help="Maximum overshoot [%]."),
+    pade_order: int = typer.Option(5, "--pade-order", min=1, max=12, help="Padé order for a delay in the time domain."),
+    plot: Optional[Path] = typer.Option(None, "--plot", help="Write bode.png and step.png into this directory."),
+    as_json: bool = typer.Option(False, "--json", help="Print one JSON object instead of a table."),
+) -> None:
+    """Evaluate one controller on a plant against requirements (the Python computation agent)."""
+    from controlagent.analysis import evaluate as run_eval
+    from controlagent.loopshape import LEAD_AGENTS, Controller, loop_shaping
+    from controlagent.plant import parse_plant
+    from controlagent.requirements import Requirements, assess, parse_ts_window
+
+    try:
+        g = parse_plant(plant)
+        lo, hi = parse_ts_window(ts)
+        req = Requirements(pm, lo, hi, sse, gm, overshoot)
+        if num is not None or den is not None:
+            if num is None or den is None:
+                fail("give both --num and --den for your own controller")
+            if omega_l is not None or beta_b is not None or beta_l is not None:
+                fail("give either the loop-shaping knobs (--omega-l/--beta-b/--beta-l) or --num/--den, not both")
+            k = Controller.from_coeffs(parse_coeffs(num, "--num"), parse_coeffs(den, "--den"))
+        else:
+            if omega_l is None or beta_b is None:
+                fail("give --omega-l and --beta-b (and --beta-l for a lead), or your own --num/--den")
+            k = loop_shaping(g, omega_l, beta_b, beta_l)
+        perf = run_eval(g, k, pade_order=pade_order)
+        result = assess(perf, req)
+    except ControlAgentError as exc:
+        fail(str(exc))
+        return
+    plots = {}
+    if plot is not None:
+        from controlagent.plots import design_plots
+
+        plots = {name: str(p) for name, p in design_plots(g, k, perf, plot, req).items()}
+    if as_json:
+        out = {"success": result.success, "agent": g.agent, "plant": g.to_dict(),
+               "controller": {**k.to_dict(), "params": k.params}, "metrics": perf.to_dict(),
+               "verdicts": result.to_dict(), "requirements": req.to_dict(), "plots": plots}
+        typer.echo(json.dumps(out, indent=2))
+    else:
+        from controlagent.plant import AGENT_CLASSES
+
+        typer.echo(f"plant      G(s) = {g}   [agent {g.agent}: {AGENT_CLASSES[g.agent]}]")
+        typer.echo(f"controller K(s) = {k}")
+        if k.params:
+            typer.echo("           " + ", ".join(f"{n} = {v:.6g}" for n, v in k.params.items()))
+        typer.echo("")
+        typer.echo(render_table(perf, result))
+        for note in perf.notes:
+            typer.echo(f"note: {note}")
+        if plant_delay_note := (f"note: time response uses a Padé-{pade_order} delay model; margins use the exact delay"
+                                if g.delay else ""):
+            typer.echo(plant_delay_note)
+        typer.echo("")
+        typer.echo("SUCCESS: every requirement holds." if result.success else
+                   "FAILED: " + result.feedback())
+        for name, p in plots.items():
+            typer.echo(f"{name} plot: {p}")
+    raise typer.Exit(0 if result.success else 1)
+
+
+def main() -> None:
+    """Console-script entry point."""
+    app()
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,209 @@
+"""Design requirements, per-requirement verdicts, normalised errors and feedback text.
+
+>>> req = Requirements(phase_margin_min=60, settling_time_min=0.5, settling_time_max=3.0,
+...                    steadystate_error_max=1e-4)
+>>> parse_ts_window("0.005:3.726")
+(0.005, 3.726)
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import asdict, dataclass
+from typing import Any
+
+from controlagent.analysis import Performance
+from controlagent.errors import RequirementsError
+
+
+@dataclass(frozen=True)
+class Requirements:
+    """What the closed loop must achieve. ``None`` leaves a requirement out.
+
+    Stability is always required. Phase and gain margins are minimums (deg, dB); the
+    settling time (2%, s) must fall inside ``[settling_time_min, settling_time_max]``;
+    the unit-step steady-state error and the overshoot (%) are maximums.
+    """
+
+    phase_margin_min: float
+    settling_time_min: float
+    settling_time_max: float
+    steadystate_error_max: float | None = None
+    gain_margin_min: float | None = None
+    overshoot_max: float | None = None
+
+    def __post_init__(self) -> None:
+        validate(self)
+
+    def to_dict(self) -> dict[str, Any]:
+        return asdict(self)
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]) -> "Requirements":
+        """From a mapping with the keys of ControlEval tasks (extra keys are ignored)."""
+        keys = ("phase_margin_min", "settling_time_min", "settling_time_max",
+                "steadystate_error_max", "gain_margin_min", "overshoot_max")
+        return cls(**{k: d[k] for k in keys if k in d and d[k] is not None})
+
+    def describe(self) -> str:
+        """One line an engineer (or an LLM) reads, e.g. ``PM >= 60 deg, 0.5 <= Ts <= 3 s``."""
+        parts = [f"phase margin >= {self.phase_margin_min:g} deg",
+                 f"settling time (2%) between {self.settling_time_min:g} s and {self.settling_time_max:g} s"]
+        if self.steadystate_error_max is not None:
+            parts.append(f"steady-state error <= {self.steadystate_error_max:g}")
+        if self.gain_margin_min is not None:
+            parts.append(f"gain margin >= {self.gain_margin_min:g} dB")
+        if self.overshoot_max is not None:
+            parts.append(f"overshoot <= {self.overshoot_max:g}%")
+        return "closed-loop stable, " + ", ".join(parts)
+
+
+def _finite(name: str, v: Any) -> float:
+    if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
+        raise RequirementsError(f"{name} must be a finite number, got {v!r}")
+    return float(v)
+
+
+def validate(req: Requirements) -> None:
+    """Reject contradictory or impossible requirement sets, saying why."""
+    pm = _finite("phase_margin_min", req.phase_margin_min)
+    if pm >= 180:
+        raise RequirementsError(f"a phase margin of {pm:g} deg is impossible: margins lie below 180 deg")
+    if pm < 0:
+        raise RequirementsError(f"phase_margin_min must be >= 0 deg, got {pm:g}")
+    lo = _finite("settling_time_min", req.settling_time_min)
+    hi = _finite("settling_time_max", req.settling_time_max)
+    if lo < 0:
+        raise RequirementsError(f"settling_time_min must be >= 0 s, got {lo:g}")
+    if hi <= lo:
+        raise RequirementsError(f"the settling-time window [{lo:g}, {hi:g}] s is empty")
+    if req.steadystate_error_max is not None and _finite("steadystate_error_max", req.steadystate_error_max) < 0:
+        raise RequirementsError("steadystate_error_max must be >= 0")
+    if req.gain_margin_min is not None and _finite("gain_margin_min", req.gain_margin_min) < 0:
+        raise RequirementsError("gain_margin_min must be >= 0 dB")
+    if req.overshoot_max is not None and _finite("overshoot_max", req.overshoot_max) < 0:
+        raise RequirementsError("overshoot_max must be >= 0 %")
+
+
+def parse_ts_window(text: str) -> tuple[float, float]:
+    """Parse ``MIN:MAX`` (seconds) into a tuple, with a clear error."""
+    parts = text.split(":")
+    if len(parts) != 2:
+        raise RequirementsError(f"settling-time window {text!r} must look like MIN:MAX, e.g. 0.5:3")
+    try:
+        lo, hi = float(parts[0]), float(parts[1])
+    except ValueError:
+        raise RequirementsError(f"settling-time window {text!r} must hold two numbers") from None
+    return lo, hi
+
+
+@dataclass(frozen=True)
+class Verdict:
+    """Whether one requirement holds, with the measured value and a sentence about it."""
+
+    ok: bool
+    measured: float | bool | None
+    required: str
+    message: str
+
+
+@dataclass(frozen=True)
+class Assessment:
+    """All verdicts for one design; ``success`` when every one holds."""
+
+    success: bool
+    verdicts: dict[str, Verdict]
+
+    @property
+    def failed(self) -> list[str]:
+        return [k for k, v in self.verdicts.items() if not v.ok]
+
+    def feedback(self) -> str:
+        """The failure sentences the next design iteration reads (empty on success)."""
+        return " ".join(v.message for v in self.verdicts.values() if not v.ok)
+
+    def to_dict(self) -> dict[str, Any]:
+        def val(x: Any) -> Any:
+            return ("inf" if x > 0 else "-inf") if isinstance(x, float) and math.isinf(x) else x
+        return {k: {"ok": v.ok, "measured": val(v.measured), "required": v.required, "message": v.message}
+                for k, v in self.verdicts.items()}
+
+
+def assess(perf: Performance, req: Requirements) -> Assessment:
+    """Check a measured design against the requirements (SPEC §1: all must hold)."""
+    v: dict[str, Verdict] = {}
+    if perf.stable:
+        v["stability"] = Verdict(True, True, "stable", "The closed loop is stable.")
+    else:
+        worst = max((p.real for p in perf.closed_loop_poles), default=float("nan"))
+        where = f" (a closed-loop pole sits at real part {worst:.3g})" if math.isfinite(worst) else ""
+        v["stability"] = Verdict(False, False, "stable",
+                                 f"The closed loop is unstable{where}; no settling time exists.")
+    pm, pm_min = perf.phase_margin, req.phase_margin_min
+    if pm >= pm_min:
+        v["phase_margin"] = Verdict(True, pm, f">= {pm_min:g} deg", f"Phase margin {_deg(pm)} meets {pm_min:g} deg.")
+    else:
+        v["phase_margin"] = Verdict(False, pm, f">= {pm_min:g} deg",
+                                    f"Phase margin is {_deg(pm)}, short of the required {pm_min:g} deg "
+                                    f"by {pm_min - pm:.1f} deg: the loop needs more phase at crossover.")
+    ts, lo, hi = perf.settling_time, req.settling_time_min, req.settling_time_max
+    window = f"in [{lo:g}, {hi:g}] s"
+    if ts is None:
+        v["settling_time"] = Verdict(False, None, window, "The response never settles, so the settling-time window cannot be met.")
+    elif ts > hi:
+        v["settling_time"] = Verdict(False, ts, window, f"Settling time {ts:.4g} s is longer than the allowed {hi:g} s "
+                                     f"({(ts - hi) / hi * 100:.0f}% too slow): the response must be faster.")
+    elif ts < lo:
+        v["settling_time"] = Verdict(False, ts, window, f"Settling time {ts:.4g} s is shorter than the allowed minimum {lo:g} s: "
+                                     "the response is faster than asked for.")
+    else:
+        v["settling_time"] = Verdict(True, ts, window, f"Settling time {ts:.4g} s lies inside [{lo:g}, {hi:g}] s.")
+    if req.steadystate_error_max is not None:
+        e, emax = perf.steadystate_error, req.steadystate_error_max
+        ok = e is not None and e <= emax
+        msg = (f"Steady-state error {e:.3g} is within {emax:g}." if ok else
+               "The steady-state error is undefined because the loop is unstable." if e is None else
+               f"Steady-state error {e:.3g} exceeds {emax:g}: more low-frequency loop gain is needed.")
+        v["steadystate_error"] = Verdict(ok, e, f"<= {emax:g}", msg)
+    if req.gain_margin_min is not None:
+        gm, gmin = perf.gain_margin, req.gain_margin_min
+        ok = gm >= gmin
+        msg = (f"Gain margin {_db(gm)} meets {gmin:g} dB." if ok else
+               f"Gain margin {_db(gm)} is below the required {gmin:g} dB.")
+        v["gain_margin"] = Verdict(ok, gm, f">= {gmin:g} dB", msg)
+    if req.overshoot_max is not None:
+        os_, omax = perf.overshoot, req.overshoot_max
+        ok = os_ is not None and os_ <= omax
+        msg = (f"Overshoot {os_:.3g}% is within {omax:g}%." if ok else
+               "The overshoot is undefined because the response does not settle." if os_ is None else
+               f"Overshoot {os_:.3g}% exceeds {omax:g}%: the loop is too lightly damped.")
+        v["overshoot"] = Verdict(ok, os_, f"<= {omax:g}%", msg)
+    return Assessment(all(x.ok for x in v.values()), v)
+
+
+def _deg(x: float) -> str:
+    return "infinite (no gain crossover)" if math.isinf(x) else f"{x:.2f} deg"
+
+
+def _db(x: float) -> str:
+    return "infinite" if math.isinf(x) else f"{x:.2f} dB"
+
+
+def normalised_errors(perf: Performance, req: Requirements) -> dict[str, float | None]:
+    """Settling-time and phase-margin errors in % (SPEC §3); 0 when the requirement holds.
+
+    The settling-time error is ``None`` when the design has no settling time.
+    """
+    lo, hi, ts = req.settling_time_min, req.settling_time_max, perf.settling_time
+    width = hi - lo
+    if ts is None:
+        ts_err = None
+    elif ts > hi:
+        ts_err = (ts - hi) / width * 100
+    elif ts < lo:
+        ts_err = (lo - ts) / width * 100
+    else:
+        ts_err = 0.0
+    pm, pmin = perf.phase_margin, req.phase_margin_min
+    pm_err = (pm - pmin) / pmin * 100 if (pm < pmin and pmin > 0) else 0.0
+    return {"settling_time_error": ts_err, "phase_margin_error": pm_err}

@@ -1,0 +1,1 @@
+"""ControlEval: the benchmark tasks, methods, resumable runner and reports."""

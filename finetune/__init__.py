@@ -1,0 +1,1 @@
+"""The fine-tuning kit: design traces -> SFT dataset -> LoRA adapter -> GGUF."""

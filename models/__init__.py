@@ -1,0 +1,1 @@
+"""Model registry data (registry.toml) and small shipped model files."""
