@@ -121,6 +121,11 @@ def pade(delay: float, order: int) -> tuple[np.ndarray, np.ndarray]:
     return num / den[0], den / den[0]
 
 
+def _lpad(p: np.ndarray, size: int) -> np.ndarray:
+    """Left-pad coefficients with zeros to ``size`` (same polynomial, more leading zeros)."""
+    return p if p.size == size else np.concatenate([np.zeros(size - p.size), p])
+
+
 def _clean(p: np.ndarray, rel: float = 1e-14) -> np.ndarray:
     """Zero coefficients negligible next to the largest one, then drop leading zeros."""
     p = np.asarray(p, dtype=float)
@@ -221,20 +226,31 @@ def gain_crossovers(loop: _Loop, w0: float, lo: float, hi: float) -> list[float]
     n, d = _jw_poly(loop.num, w0), _jw_poly(loop.den, w0)
     nn, dd = np.convolve(n, np.conj(n)).real, np.convolve(d, np.conj(d)).real
     size = max(nn.size, dd.size)
-    p = np.pad(nn, (size - nn.size, 0)) - np.pad(dd, (size - dd.size, 0))
+    p = _lpad(nn, size) - _lpad(dd, size)
     cands = [x * w0 for x in _real_positive_roots(p)]
 
     def f(w: float) -> float:
         return math.log(abs(loop.resp(w)))
 
-    found = [_polish(f, w, lo / 10, hi * 10) for w in cands]
-    grid = np.geomspace(min(lo, *(found or [lo])), max(hi, *(found or [hi])), 160)
-    vals = np.log(np.abs(loop.resp_vec(grid)))
+    found = _dedupe([w for w in (_polish(f, w, lo / 10, hi * 10) for w in cands) if abs(f(w)) < 1e-6])
+    return _scan_if_inconsistent(f, found, lo, hi)
+
+
+def _scan_if_inconsistent(f, found: list[float], lo: float, hi: float) -> list[float]:
+    """Cheap guard on the polynomial roots: the sign change of f between the scan ends
+    must match the parity of the roots found; if not, scan a log grid for brackets."""
+    a, b = min([lo, *found]) / 10, max([hi, *found]) * 10
+    fa, fb = f(a), f(b)
+    if (len(found) % 2 == 1) == (fa * fb < 0):
+        return found
+    grid = np.geomspace(a, b, 400)
+    vals = np.array([f(w) for w in grid])
+    extra = list(found)
     for i in np.flatnonzero(np.sign(vals[:-1]) * np.sign(vals[1:]) < 0):
-        a, b = grid[i], grid[i + 1]
-        if not any(a <= w <= b for w in found):
-            found.append(brentq(f, a, b, xtol=1e-14 * a, rtol=1e-13))
-    return _dedupe([w for w in found if abs(f(w)) < 1e-6])
+        lo_i, hi_i = grid[i], grid[i + 1]
+        if not any(lo_i <= w <= hi_i for w in found):
+            extra.append(brentq(f, lo_i, hi_i, xtol=1e-14 * lo_i, rtol=1e-13))
+    return _dedupe(extra)
 
 
 class _Phase:
@@ -280,15 +296,9 @@ def phase_crossovers(loop: _Loop, w0: float, lo: float, hi: float) -> list[float
             v = loop.resp(w)
             return v.imag / max(abs(v), 1e-300)
 
-        found = [_polish(im, w, lo / 10, hi * 10) for w in cands]
-        grid = np.geomspace(lo, hi, 160)
-        vals = loop.resp_vec(grid)
-        s = np.sign(vals.imag)
-        for i in np.flatnonzero(s[:-1] * s[1:] < 0):
-            a, b = grid[i], grid[i + 1]
-            if vals[i].real < 0 and not any(a <= w <= b for w in found):
-                found.append(brentq(im, a, b, xtol=1e-14 * a, rtol=1e-13))
-        return _dedupe([w for w in found if loop.resp(w).real < 0 and abs(im(w)) < 1e-6])
+        found = _dedupe([w for w in (_polish(im, w, lo / 10, hi * 10) for w in cands) if abs(im(w)) < 1e-6])
+        found = _scan_if_inconsistent(im, found, lo, hi)
+        return [w for w in found if loop.resp(w).real < 0]
     hi = max(hi, 8 * math.pi / loop.delay)
     n_lin = int(min(20_000, math.ceil(hi * loop.delay / (math.pi / 4)))) + 2
     grid = np.unique(np.concatenate([np.geomspace(lo, hi, 400), np.linspace(lo, hi, n_lin)]))
@@ -371,6 +381,13 @@ class StepResponse:
             acc += r * cmath.exp(p * t)
         return self.final_value + acc.real
 
+    def slope_at(self, t: float) -> float:
+        """dy/dt at one time (exact, from the modal form): locates the peak."""
+        acc = 0j
+        for p, r in zip(self._p, self._r):  # type: ignore[attr-defined]
+            acc += r * p * cmath.exp(p * t)
+        return acc.real
+
     def __post_init__(self) -> None:
         object.__setattr__(self, "_p", [complex(p) for p in self.poles])
         object.__setattr__(self, "_r", [complex(r) for r in self.residues])
@@ -385,7 +402,7 @@ class StepResponse:
                 t = max(t, math.log(2 * n * a / band) / -p.real)
         return t
 
-    def grid(self, t_end: float, min_points: int = 600) -> np.ndarray:
+    def grid(self, t_end: float, min_points: int = 200) -> np.ndarray:
         """Time grid on [0, t_end], fine enough for every mode while it still matters."""
         band_amp = SETTLING_BAND * max(abs(self.final_value), 1e-300)
         n = len(self.poles)
@@ -463,7 +480,10 @@ def step_metrics(resp: StepResponse, band: float = SETTLING_BAND) -> dict[str, f
     i = int(np.argmax(ys))
     peak = ys[i]
     if 0 < i < len(t) - 1:
-        peak = max(peak, _parabola_peak(t[i - 1:i + 2], ys[i - 1:i + 2]))
+        a, b = t[i - 1], t[i + 1]
+        if sgn * resp.slope_at(a) > 0 > sgn * resp.slope_at(b):
+            tp = brentq(resp.slope_at, a, b, xtol=1e-14 * b, rtol=1e-13)
+            peak = max(peak, sgn * resp.at(tp))
     overshoot = max(0.0, (peak / abs(y_ss) - 1.0) * 100.0)
     rise = None
     lo_idx = np.flatnonzero(ys >= 0.1 * abs(y_ss))
@@ -472,18 +492,6 @@ def step_metrics(resp: StepResponse, band: float = SETTLING_BAND) -> dict[str, f
         rise = _cross_time(t, ys, lo_idx[0], 0.1 * abs(y_ss))
         rise = _cross_time(t, ys, hi_idx[0], 0.9 * abs(y_ss)) - rise
     return {"settling_time": float(ts), "overshoot": float(overshoot), "rise_time": None if rise is None else float(rise)}
-
-
-def _parabola_peak(t: np.ndarray, y: np.ndarray) -> float:
-    (t0, t1, t2), (y0, y1, y2) = t, y
-    d = (t0 - t1) * (t0 - t2) * (t1 - t2)
-    a = (t2 * (y1 - y0) + t1 * (y0 - y2) + t0 * (y2 - y1)) / d
-    b = (t2 * t2 * (y0 - y1) + t1 * t1 * (y2 - y0) + t0 * t0 * (y1 - y2)) / d
-    c = y0 - a * t0 * t0 - b * t0
-    if a >= 0:
-        return float(max(y))
-    tv = -b / (2 * a)
-    return float(a * tv * tv + b * tv + c) if t0 <= tv <= t2 else float(max(y))
 
 
 def _cross_time(t: np.ndarray, y: np.ndarray, i: int, level: float) -> float:
@@ -552,7 +560,7 @@ def closed_loop(plant: Plant, controller: Controller, pade_order: int = 5) -> tu
         model = f"pade-{pade_order}"
     n, d = _clean(n), _clean(d)
     size = max(n.size, d.size)
-    char = np.pad(d, (size - d.size, 0)) + np.pad(n, (size - n.size, 0))
+    char = _lpad(d, size) + _lpad(n, size)
     return n, _clean(char), model
 
 
@@ -624,8 +632,7 @@ def evaluate(
 
 
 def _pad_to(p: np.ndarray, size: int) -> np.ndarray:
-    p = _trim(p)
-    return np.concatenate([np.zeros(size - p.size), p])
+    return _lpad(_trim(p), size)
 
 
 def step_response(plant: Plant, controller: Controller, pade_order: int = 5) -> StepResponse | None:
