@@ -1,0 +1,323 @@
+"""OpenAI-compatible HTTP chat backend (stdlib ``urllib``), for llama.cpp servers and others.
+
+The API key is read from the environment variable *named* in the config at each request
+and is never stored on the backend, so it cannot appear in a repr, a trace, a log line
+or an exception message; any server text quoted in an error has it masked as well.
+
+Structured answers: servers differ in how they take a JSON schema. ``response_format``
+selects one of
+
+* ``json_schema``: ``{"type": "json_schema", "json_schema": {...}}`` (OpenAI, llama-server);
+* ``json_object``: ``{"type": "json_object", "schema": ...}`` (llama_cpp.server);
+* ``grammar``: our bounded GBNF in the ``grammar`` field (llama.cpp servers only);
+* ``none``: no constraint, the schema is only used to validate;
+* ``auto``: try ``json_schema``, then ``json_object``, then ``none`` while the server
+  rejects the request's shape, and remember what it accepted.
+
+Whatever the server was asked, the answer is parsed and validated here.
+"""
+
+from __future__ import annotations
+
+import http.client
+import json
+import logging
+import os
+import time
+import urllib.error
+import urllib.parse
+import urllib.request
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import Any
+
+from controlagent.config import ConfigError
+from controlagent.llm.base import ChatBackend, ChatDefaults, ChatRequest, Completion, TraceSink
+from controlagent.llm.errors import BackendError
+from controlagent.llm.grammar import schema_to_gbnf
+
+logger = logging.getLogger("controlagent.llm.http")
+
+RETRY_STATUSES = frozenset({408, 429, 500, 502, 503, 504})
+FALLBACK_STATUSES = frozenset({400, 422})
+AUTO_FORMATS = ("json_schema", "json_object", "none")
+FORMATS = ("auto", "json_schema", "json_object", "grammar", "none")
+MASK = "[redacted]"
+
+
+@dataclass(frozen=True)
+class _HttpFailure:
+    """A request that got an HTTP error status; message already redacted."""
+
+    status: int
+    message: str
+
+    @property
+    def refused_format(self) -> bool:
+        """Whether the server rejected the request's shape, e.g. an unknown response_format.
+
+        OpenAI-style servers answer 400 or 422; llama_cpp.server answers 500 with the
+        validation error naming ``response_format``.
+        """
+        return self.status in FALLBACK_STATUSES or "response_format" in self.message
+
+
+class OpenAIHttpBackend(ChatBackend):
+    """Chat through an OpenAI-compatible ``/chat/completions`` endpoint.
+
+    Parameters
+    ----------
+    base_url
+        API root including the version, e.g. ``http://127.0.0.1:8080/v1``.
+    model
+        Model name sent to the server; None leaves it to the server.
+    api_key_env
+        Name of the environment variable holding the API key; None sends no key.
+    timeout_s
+        Timeout of each HTTP attempt.
+    retries
+        Extra attempts after a 408/429/5xx reply, a timeout or a connection error.
+    backoff_s, max_backoff_s
+        First retry delay, doubled each retry, capped (a ``Retry-After`` header counts
+        too, within the cap).
+    response_format
+        How to ask for JSON, see the module docstring.
+    defaults, trace
+        See :class:`~controlagent.llm.base.ChatBackend`.
+    sleep
+        The sleep function used between retries (tests pass a fake).
+    """
+
+    name = "openai"
+
+    def __init__(
+        self,
+        base_url: str,
+        model: str | None = None,
+        *,
+        api_key_env: str | None = None,
+        timeout_s: float = 120.0,
+        retries: int = 3,
+        backoff_s: float = 0.5,
+        max_backoff_s: float = 8.0,
+        response_format: str = "auto",
+        defaults: ChatDefaults | None = None,
+        trace: TraceSink | None = None,
+        sleep: Callable[[float], None] = time.sleep,
+    ) -> None:
+        super().__init__(defaults=defaults, trace=trace)
+        parsed = urllib.parse.urlsplit(base_url)
+        if parsed.scheme not in ("http", "https") or not parsed.hostname:
+            raise ConfigError(
+                f"base_url must be an http(s) URL like http://127.0.0.1:8080/v1, got {_safe_url(base_url)!r}"
+            )
+        if response_format not in FORMATS:
+            raise ConfigError(f"response_format must be one of {', '.join(FORMATS)}, got {response_format!r}")
+        if retries < 0 or timeout_s <= 0:
+            raise ConfigError("retries must be >= 0 and timeout_s > 0")
+        self.base_url = base_url.rstrip("/")
+        self.model = model
+        self.api_key_env = api_key_env
+        self.timeout_s = timeout_s
+        self.retries = retries
+        self.backoff_s = backoff_s
+        self.max_backoff_s = max_backoff_s
+        self.response_format = response_format
+        self._accepted_format: str | None = None
+        self._sleep = sleep
+
+    @property
+    def model_id(self) -> str:
+        return self.model or "server-default"
+
+    @property
+    def endpoint(self) -> str:
+        """The chat completions URL."""
+        return f"{self.base_url}/chat/completions"
+
+    def __repr__(self) -> str:
+        return (
+            f"OpenAIHttpBackend(base_url={_safe_url(self.base_url)!r}, model={self.model!r}, "
+            f"api_key_env={self.api_key_env!r}, response_format={self.response_format!r})"
+        )
+
+    def _complete(self, request: ChatRequest) -> Completion:
+        failure: _HttpFailure | None = None
+        formats = self._formats(request)
+        for index, fmt in enumerate(formats):
+            outcome = self._post(self._body(request, fmt))
+            if isinstance(outcome, dict):
+                if self.response_format == "auto" and request.schema is not None:
+                    self._accepted_format = fmt
+                return self._completion(outcome)
+            failure = outcome
+            if not (outcome.refused_format and index + 1 < len(formats)):
+                break
+            logger.info(
+                "server refused response_format %s (HTTP %d), trying %s", fmt, outcome.status, formats[index + 1]
+            )
+        assert failure is not None
+        raise BackendError(f"{_safe_url(self.endpoint)} answered HTTP {failure.status}: {failure.message}")
+
+    def _formats(self, request: ChatRequest) -> tuple[str, ...]:
+        """The response formats to try, in order, for this request."""
+        if request.schema is None:
+            return ("none",)
+        if self.response_format != "auto":
+            return (self.response_format,)
+        if self._accepted_format is not None:
+            return (self._accepted_format,)
+        return AUTO_FORMATS
+
+    def _body(self, request: ChatRequest, fmt: str) -> dict[str, Any]:
+        """The JSON request body for `request`, asking for JSON the way `fmt` says."""
+        body: dict[str, Any] = {
+            "messages": list(request.messages),
+            "temperature": request.temperature,
+            "seed": request.seed,
+            "max_tokens": request.max_tokens,
+            "stream": False,
+        }
+        if self.model is not None:
+            body["model"] = self.model
+        schema = request.schema
+        if schema is not None and fmt == "json_schema":
+            body["response_format"] = {"type": "json_schema", "json_schema": {"name": "answer", "schema": schema}}
+        elif schema is not None and fmt == "json_object":
+            body["response_format"] = {"type": "json_object", "schema": schema}
+        elif schema is not None and fmt == "grammar":
+            body["grammar"] = schema_to_gbnf(schema)
+        return body
+
+    def _headers(self) -> dict[str, str]:
+        headers = {"Content-Type": "application/json", "Accept": "application/json"}
+        if self.api_key_env:
+            key = os.environ.get(self.api_key_env)
+            if not key:
+                raise BackendError(f"environment variable {self.api_key_env} (api_key_env) is not set or empty")
+            headers["Authorization"] = f"Bearer {key}"
+        return headers
+
+    def _post(self, body: dict[str, Any]) -> dict[str, Any] | _HttpFailure:
+        """POST `body`, retrying transient failures; the parsed reply or an HTTP failure.
+
+        Raises
+        ------
+        BackendError
+            When the server stays unreachable (or keeps failing) after every retry.
+        """
+        data = json.dumps(body).encode("utf-8")
+        attempts = self.retries + 1
+        reason = ""
+        for attempt in range(attempts):
+            logger.debug("POST %s attempt %d/%d", _safe_url(self.endpoint), attempt + 1, attempts)
+            request = urllib.request.Request(self.endpoint, data=data, headers=self._headers(), method="POST")
+            retry_after: float | None = None
+            try:
+                with urllib.request.urlopen(request, timeout=self.timeout_s) as response:
+                    raw = response.read()
+            except urllib.error.HTTPError as exc:
+                failure = _HttpFailure(exc.code, self._redact(_error_text(exc)))
+                if exc.code not in RETRY_STATUSES or failure.refused_format:
+                    return failure
+                reason = f"HTTP {exc.code}: {failure.message}"
+                retry_after = _retry_after(exc.headers.get("Retry-After") if exc.headers else None)
+            except (urllib.error.URLError, TimeoutError, ConnectionError, http.client.HTTPException) as exc:
+                reason = self._redact(str(getattr(exc, "reason", exc)) or type(exc).__name__)
+            else:
+                try:
+                    reply = json.loads(raw)
+                except ValueError:
+                    reply = {"_invalid_body": self._redact(raw[:200].decode("utf-8", "replace"))}
+                return reply if isinstance(reply, dict) else {"_invalid_body": "not a JSON object"}
+            if attempt + 1 < attempts:
+                delay = min(self.max_backoff_s, retry_after if retry_after is not None else self.backoff_s * 2**attempt)
+                logger.warning(
+                    "%s failed (%s); retry %d/%d in %.2fs",
+                    _safe_url(self.endpoint),
+                    reason,
+                    attempt + 1,
+                    self.retries,
+                    delay,
+                )
+                self._sleep(delay)
+        raise BackendError(f"{_safe_url(self.endpoint)} failed after {attempts} attempt(s): {reason}")
+
+    def _completion(self, reply: dict[str, Any]) -> Completion:
+        """Read a chat completions reply; a malformed one becomes an ``error`` completion."""
+        usage = reply.get("usage") or {}
+        model = str(reply.get("model") or self.model_id)
+        try:
+            choice = reply["choices"][0]
+            text = choice["message"]["content"] or ""
+        except (KeyError, IndexError, TypeError):
+            detail = reply.get("_invalid_body") or "no choices[0].message.content"
+            return Completion("", "error", 0, 0, model, error=f"malformed server reply: {detail}")
+        finish = choice.get("finish_reason") or "stop"
+        error = None if finish in ("stop", "length") else f"server finish_reason {finish!r}"
+        details = usage.get("prompt_tokens_details") or {}
+        return Completion(
+            text=text,
+            finish_reason=finish if error is None else "error",
+            prompt_tokens=int(usage.get("prompt_tokens") or 0),
+            completion_tokens=int(usage.get("completion_tokens") or 0),
+            model=model,
+            error=error,
+            cached_tokens=int(details.get("cached_tokens") or 0),
+        )
+
+    def _redact(self, text: str) -> str:
+        """`text` with the API key (if any is set) masked."""
+        key = os.environ.get(self.api_key_env, "") if self.api_key_env else ""
+        return text.replace(key, MASK) if len(key) >= 4 else text
+
+
+def _error_text(exc: urllib.error.HTTPError) -> str:
+    """The server's error message from an HTTP error reply, shortened."""
+    try:
+        raw = exc.read()[:2000].decode("utf-8", "replace")
+    except OSError:
+        raw = ""
+    try:
+        data = json.loads(raw)
+        message = data.get("error", data) if isinstance(data, dict) else data
+        if isinstance(message, dict):
+            message = message.get("message", message)
+        raw = message if isinstance(message, str) else json.dumps(message)
+    except ValueError:
+        pass
+    return (raw.strip() or exc.reason or "no message")[:300]
+
+
+def _retry_after(value: str | None) -> float | None:
+    """Seconds from a ``Retry-After`` header given in seconds; None otherwise."""
+    try:
+        return max(0.0, float(value)) if value is not None else None
+    except ValueError:
+        return None
+
+
+def _safe_url(url: str) -> str:
+    """`url` without any ``user:password@`` part."""
+    parts = urllib.parse.urlsplit(url)
+    if parts.username is None and parts.password is None:
+        return url
+    host = parts.hostname or ""
+    netloc = host + (f":{parts.port}" if parts.port else "")
+    return urllib.parse.urlunsplit((parts.scheme, netloc, parts.path, parts.query, parts.fragment))
+
+
+def from_config(config: Any, trace: TraceSink | None = None) -> OpenAIHttpBackend:
+    """Make an :class:`OpenAIHttpBackend` from an :class:`~controlagent.config.LLMConfig`."""
+    if not config.base_url:
+        raise ConfigError("the openai backend needs a base URL (--base-url or base_url in the config file)")
+    return OpenAIHttpBackend(
+        config.base_url,
+        config.model,
+        api_key_env=config.api_key_env,
+        timeout_s=config.timeout_s,
+        retries=config.retries,
+        response_format=config.response_format,
+        defaults=ChatDefaults(config.temperature, config.seed, config.max_tokens),
+        trace=trace,
+    )
