@@ -149,6 +149,110 @@ def evaluate(
     raise typer.Exit(0 if result.success else 1)
 
 
+@app.command()
+def design(
+    plant: str = typer.Argument(..., help='Plant, e.g. "19.95/(s+0.3897)" (same syntax as evaluate).'),
+    pm: float = typer.Option(..., "--pm", help="Minimum phase margin [deg]."),
+    ts: str = typer.Option(..., "--ts", help="Settling-time window MIN:MAX [s]."),
+    sse: Optional[float] = typer.Option(None, "--sse", help="Maximum steady-state error for a unit step."),
+    gm: Optional[float] = typer.Option(None, "--gm", help="Minimum gain margin [dB]."),
+    overshoot: Optional[float] = typer.Option(None, "--overshoot", help="Maximum overshoot [%]."),
+    backend: Optional[str] = typer.Option(None, "--backend", help="llamacpp | openai | expert (default: config, else llamacpp)."),
+    model: Optional[str] = typer.Option(None, "--model", help="Registry name or GGUF path (default: the embedded model)."),
+    adapter: Optional[str] = typer.Option(None, "--adapter", help="LoRA adapter: registry name or GGUF path."),
+    base_url: Optional[str] = typer.Option(None, "--base-url", help="OpenAI-compatible server URL (openai backend)."),
+    api_key_env: Optional[str] = typer.Option(None, "--api-key-env", help="Name of the env variable holding the API key."),
+    max_iter: Optional[int] = typer.Option(None, "--max-iter", min=1, help="Iteration budget (default: the agent's, 10/20/30)."),
+    seed: int = typer.Option(0, "--seed", help="Sampling seed."),
+    temperature: Optional[float] = typer.Option(None, "--temperature", help="Sampling temperature."),
+    compact: bool = typer.Option(False, "--compact", help="Use the short design instructions (small-context models)."),
+    trust_router: bool = typer.Option(False, "--trust-router", help="Use the LLM's routing even when it disagrees with the computed class."),
+    out: Path = typer.Option(Path("design-out"), "--out", help="Folder for report.md, trace.jsonl, bode.png, step.png."),
+    as_json: bool = typer.Option(False, "--json", help="Print one JSON object at the end (progress goes to stderr)."),
+) -> None:
+    """Design a controller with an LLM agent (or the expert engineer), verified by Python."""
+    from controlagent.agents.loop import LoopOptions, run_design
+    from controlagent.agents.router import route as route_plant
+    from controlagent.agents.specs import AGENTS
+    from controlagent.analysis import evaluate as run_eval
+    from controlagent.memory import describe_attempt
+    from controlagent.plant import AGENT_CLASSES, parse_plant
+    from controlagent.requirements import Requirements, assess, parse_ts_window
+    from controlagent.trace import TraceWriter
+
+    try:
+        g = parse_plant(plant)
+        lo, hi = parse_ts_window(ts)
+        req = Requirements(pm, lo, hi, sse, gm, overshoot)
+    except ControlAgentError as exc:
+        fail(str(exc))
+        return
+    say = (lambda m: typer.echo(m, err=True)) if as_json else typer.echo
+    try:
+        if (backend or "").lower() == "expert":
+            from controlagent.agents.proposers import ExpertProposer
+
+            proposer, chat = ExpertProposer(), None
+        else:
+            from controlagent.agents.proposers import ChatProposer
+            from controlagent.llm.factory import make_backend
+
+            say("loading model ...")
+            chat = make_backend(backend, model=model, adapter=adapter, base_url=base_url, api_key_env=api_key_env)
+            proposer = ChatProposer(chat, adapter)
+        rt = route_plant(g, req, chat, trust_llm=trust_router, seed=seed)
+    except ControlAgentError as exc:
+        fail(str(exc))
+        return
+    if not rt.agreed:
+        say(f"router: the LLM chose agent {rt.llm_agent}, the plant is class {rt.computed_agent}; using {rt.agent}")
+    spec = AGENTS[rt.agent]
+    say(f"agent {spec.number} ({AGENT_CLASSES[spec.number]}), budget {max_iter or spec.budget}, backend "
+        f"{proposer.backend} ({proposer.model})")
+    out.mkdir(parents=True, exist_ok=True)
+    trace_path = out / "trace.jsonl"
+    trace_path.unlink(missing_ok=True)
+
+    def progress(k: int, attempt) -> None:
+        say(describe_attempt(k, attempt, spec.knob_names))
+
+    options = LoopOptions(max_iter=max_iter, compact=compact, seed=seed, temperature=temperature)
+    with TraceWriter(trace_path) as tw:
+        tw.write("route", task=None, plant=g.to_dict(), requirements=req.to_dict(), backend=proposer.backend,
+                 model=proposer.model, **rt.to_dict())
+        result = run_design(g, req, proposer, spec, options, trace=tw, on_iteration=progress)
+    if chat is not None:
+        chat.close()
+    best = result.best
+    plots: dict[str, str] = {}
+    table = ""
+    if best is not None and best.controller is not None:
+        from controlagent.plots import design_plots
+
+        perf = run_eval(g, best.controller)
+        table = render_table(perf, assess(perf, req))
+        plots = {name: str(p) for name, p in design_plots(g, best.controller, perf, out, req).items()}
+    from controlagent.report import design_report
+
+    (out / "report.md").write_text(design_report(g, req, rt, result, proposer.backend, proposer.model,
+                                                 proposer.adapter, table, plots), encoding="utf-8")
+    if as_json:
+        payload = {**result.to_dict(), "route": rt.to_dict(), "trace": str(trace_path),
+                   "report": str(out / "report.md"), "plots": plots}
+        typer.echo(json.dumps(payload, indent=2))
+    else:
+        typer.echo("")
+        if best is not None and best.controller is not None:
+            typer.echo(f"controller K(s) = {best.controller}")
+            typer.echo("           " + ", ".join(f"{n} = {v:.6g}" for n, v in best.controller.params.items()))
+            typer.echo("")
+            typer.echo(table)
+        typer.echo("")
+        typer.echo(("SUCCESS: " if result.success else "NOT MET: ") + result.reason)
+        typer.echo(f"report: {out / 'report.md'}   trace: {trace_path}")
+    raise typer.Exit(0 if result.success else 1)
+
+
 def main() -> None:
     """Console-script entry point."""
     app()

@@ -1,0 +1,221 @@
+"""The one design loop every task-specific agent runs (paper Algorithm 1, SPEC §4).
+
+Each iteration builds the prompt (instruction, requirements, the memory of earlier
+designs, feedback on the last one, the response format), asks the proposer for JSON
+constrained to the agent's knobs, lets Python build and measure the controller, and
+stops on success or when the budget is spent. A broken answer becomes feedback and
+counts as an iteration; nothing in an answer can crash the loop.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass, field
+from typing import Any, Callable, Protocol, Sequence
+
+from controlagent.agents import templates
+from controlagent.agents.specs import AGENTS, AgentSpec
+from controlagent.analysis import evaluate
+from controlagent.errors import ControlAgentError
+from controlagent.loopshape import Controller, loop_shaping
+from controlagent.memory import Attempt, DesignMemory, best_attempt
+from controlagent.plant import Plant
+from controlagent.requirements import Requirements, assess
+from controlagent.trace import TraceWriter
+
+
+@dataclass(frozen=True)
+class LoopOptions:
+    """Budget, sampling and the paper's ablation switches."""
+
+    max_iter: int | None = None
+    iterate: bool = True
+    instruction: bool = True
+    python_agent: bool = True
+    feedback: bool = True
+    compact: bool = False
+    temperature: float | None = None
+    seed: int | None = None
+    max_tokens: int | None = None
+
+
+@dataclass(frozen=True)
+class DesignContext:
+    """What a rule-based proposer may read directly; language models read the messages."""
+
+    spec: AgentSpec
+    plant: Plant
+    requirements: Requirements
+    attempts: tuple[Attempt, ...]
+
+
+@dataclass(frozen=True)
+class Answer:
+    """A proposer's reply to one prompt."""
+
+    text: str
+    parsed: Any
+    error: str | None = None
+    prompt_tokens: int = 0
+    completion_tokens: int = 0
+    seconds: float = 0.0
+
+
+class Proposer(Protocol):
+    """Anything that answers a design prompt: an LLM backend wrapper or the expert."""
+
+    backend: str
+    model: str
+    adapter: str | None
+
+    def propose(self, messages: list[dict[str, str]], schema: dict[str, Any], context: DesignContext,
+                options: LoopOptions) -> Answer:
+        ...
+
+
+@dataclass
+class DesignResult:
+    """Outcome of one design loop: the successful design, or the best failure and why."""
+
+    success: bool
+    agent: int
+    iterations: int
+    attempts: list[Attempt]
+    best: Attempt | None
+    reason: str
+    prompt_tokens: int = 0
+    completion_tokens: int = 0
+    seconds: float = 0.0
+    knob_names: Sequence[str] = field(default_factory=tuple)
+
+    def to_dict(self) -> dict[str, Any]:
+        b = self.best
+        return {
+            "success": self.success, "agent": self.agent, "iterations": self.iterations,
+            "parameters": dict(zip(self.knob_names, b.parameter)) if b and b.parameter else None,
+            "controller": b.controller.to_dict() if b and b.controller else None,
+            "metrics": b.performance.to_dict() if b and b.performance else None,
+            "verdicts": b.assessment.to_dict() if b and b.assessment else None,
+            "reason": self.reason,
+            "tokens": {"prompt": self.prompt_tokens, "completion": self.completion_tokens},
+            "seconds": self.seconds,
+        }
+
+
+def build_messages(spec: AgentSpec, plant: Plant, req: Requirements, memory: DesignMemory,
+                   options: LoopOptions) -> list[dict[str, str]]:
+    """The exact chat an agent sends at this iteration."""
+    if options.instruction:
+        system = templates.load(("compact/" if options.compact else "") + spec.instruction)
+    else:
+        system = "You are a control engineer tuning a feedback controller."
+    lines = memory.render()
+    mem = templates.load("memory_header.txt") + "\n" + "\n".join(lines) if lines else templates.load("memory_empty.txt")
+    fb = ""
+    last = memory.attempts[-1] if memory.attempts else None
+    if options.feedback and last is not None and not last.success:
+        sentences = last.error if last.performance is None else last.assessment.feedback()
+        fb = templates.load("feedback_header.txt") + "\n" + sentences + "\n"
+    if options.python_agent:
+        fmt = templates.render("response_format.txt", names=", ".join(f"<{n}>" for n in spec.knob_names))
+    else:
+        fmt = templates.load("response_format_coefficients.txt")
+    user = templates.render("design_user.txt", plant=str(plant), requirements=req.describe(), memory=mem,
+                            feedback=fb, format=fmt)
+    return [{"role": "system", "content": system}, {"role": "user", "content": user}]
+
+
+COEFFICIENT_SCHEMA: dict[str, Any] = {
+    "type": "object",
+    "properties": {
+        "design": {"type": "string", "maxLength": 400},
+        "num": {"type": "array", "items": {"type": "number", "minimum": -1e6, "maximum": 1e6}, "minItems": 1, "maxItems": 4},
+        "den": {"type": "array", "items": {"type": "number", "minimum": -1e6, "maximum": 1e6}, "minItems": 1, "maxItems": 4},
+    },
+    "required": ["design", "num", "den"],
+}
+
+
+def realise(answer: Answer, spec: AgentSpec, plant: Plant, req: Requirements, python_agent: bool = True) -> Attempt:
+    """Turn an answer into a measured attempt; every defect becomes ``Attempt.error``."""
+    parsed = answer.parsed
+    design = parsed.get("design", "") if isinstance(parsed, dict) else ""
+    design = design if isinstance(design, str) else ""
+    if answer.error or not isinstance(parsed, dict):
+        return Attempt([], design=design, error=f"the answer was not usable JSON ({answer.error or 'no object'})")
+    try:
+        if python_agent:
+            values = parsed.get("parameter")
+            if not isinstance(values, list) or len(values) != len(spec.knobs) or not all(
+                    isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v) for v in values):
+                return Attempt([], design=design,
+                               error=f"'parameter' must hold {len(spec.knobs)} numbers: {', '.join(spec.knob_names)}")
+            values = [float(v) for v in values]
+            problems = [p for p in (k.check(v) for k, v in zip(spec.knobs, values)) if p]
+            if problems:
+                return Attempt(values, design=design, error="; ".join(problems))
+            controller = loop_shaping(plant, *values)
+        else:
+            values = []
+            controller = Controller.from_coeffs(parsed.get("num") or [], parsed.get("den") or [])
+        perf = evaluate(plant, controller)
+    except (ControlAgentError, ValueError, TypeError, ArithmeticError) as exc:
+        return Attempt(values if python_agent else [], design=design, error=str(exc))
+    return Attempt(values, perf, assess(perf, req), controller, design)
+
+
+def run_design(
+    plant: Plant,
+    req: Requirements,
+    proposer: Proposer,
+    spec: AgentSpec | None = None,
+    options: LoopOptions = LoopOptions(),
+    trace: TraceWriter | None = None,
+    task: str | None = None,
+    on_iteration: Callable[[int, Attempt], None] | None = None,
+) -> DesignResult:
+    """Iterate until the requirements hold or the budget is spent."""
+    spec = spec or AGENTS[plant.agent]
+    budget = 1 if not options.iterate else (options.max_iter or spec.budget)
+    memory = DesignMemory(spec.knob_names)
+    schema = spec.schema() if options.python_agent else COEFFICIENT_SCHEMA
+    start = time.perf_counter()
+    ptok = ctok = 0
+    for k in range(1, budget + 1):
+        messages = build_messages(spec, plant, req, memory, options)
+        context = DesignContext(spec, plant, req, tuple(memory.attempts))
+        answer = proposer.propose(messages, schema, context, options)
+        attempt = realise(answer, spec, plant, req, options.python_agent)
+        memory.add(attempt)
+        ptok += answer.prompt_tokens
+        ctok += answer.completion_tokens
+        if trace is not None:
+            trace.write("iteration", task=task, agent=spec.number, backend=proposer.backend, model=proposer.model,
+                        adapter=proposer.adapter, iteration=k, messages=messages, raw_answer=answer.text,
+                        parsed=answer.parsed if isinstance(answer.parsed, (dict, list)) else None,
+                        parameter=attempt.parameter,
+                        controller=attempt.controller.to_dict() if attempt.controller else None,
+                        metrics=attempt.performance.to_dict() if attempt.performance else None,
+                        verdicts=attempt.assessment.to_dict() if attempt.assessment else None,
+                        success=attempt.success,
+                        feedback=(attempt.assessment.feedback() if attempt.assessment else attempt.error) or "",
+                        error=attempt.error, tokens={"prompt": answer.prompt_tokens, "completion": answer.completion_tokens},
+                        seconds=answer.seconds)
+        if on_iteration is not None:
+            on_iteration(k, attempt)
+        if attempt.success:
+            break
+    best = best_attempt(memory.attempts, req)
+    success = bool(best and best.success)
+    if success:
+        reason = f"requirements met at iteration {len(memory.attempts)}"
+    elif best is None:
+        reason = f"no usable design in {len(memory.attempts)} iteration(s)"
+    else:
+        reason = f"budget of {budget} iteration(s) spent; closest design: " + (best.assessment.feedback() if best.assessment else "")
+    result = DesignResult(success, spec.number, len(memory.attempts), memory.attempts, best, reason, ptok, ctok,
+                          time.perf_counter() - start, spec.knob_names)
+    if trace is not None:
+        trace.write("final", task=task, **result.to_dict())
+    return result

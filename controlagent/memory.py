@@ -1,0 +1,84 @@
+"""The design memory: every earlier attempt's parameters and measured performance.
+
+The memory keeps numbers, not whole past answers, so prompts stay short (SPEC §4).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from typing import Sequence
+
+from controlagent.analysis import Performance
+from controlagent.loopshape import Controller
+from controlagent.requirements import Assessment, Requirements, normalised_errors
+
+
+@dataclass(frozen=True)
+class Attempt:
+    """One iteration of a design loop.
+
+    ``performance`` and ``assessment`` are None when the answer could not be turned into
+    a controller (unparsable, out of bounds); ``error`` then says why.
+    """
+
+    parameter: list[float]
+    performance: Performance | None = None
+    assessment: Assessment | None = None
+    controller: Controller | None = None
+    design: str = ""
+    error: str | None = None
+
+    @property
+    def success(self) -> bool:
+        return self.assessment is not None and self.assessment.success
+
+
+def _num(x: float | None, unit: str = "", digits: int = 4) -> str:
+    if x is None:
+        return "none"
+    if math.isinf(x):
+        return "inf"
+    return f"{x:.{digits}g}{unit}"
+
+
+def describe_attempt(i: int, a: Attempt, names: Sequence[str]) -> str:
+    """One memory line, e.g. ``#2 omega_L=3, beta_b=3.16 -> stable, PM 79.8 deg, Ts 2.99 s: ok``."""
+    knobs = ", ".join(f"{n}={v:.4g}" for n, v in zip(names, a.parameter)) or "no parameters"
+    if a.performance is None:
+        return f"#{i} {knobs} -> rejected: {a.error}"
+    p = a.performance
+    status = "stable" if p.stable else "UNSTABLE"
+    verdict = "meets every requirement" if a.success else "fails " + ", ".join(
+        k.replace("_", " ") for k in (a.assessment.failed if a.assessment else []))
+    return (f"#{i} {knobs} -> {status}, PM {_num(p.phase_margin, ' deg')}, Ts {_num(p.settling_time, ' s')}, "
+            f"overshoot {_num(p.overshoot, '%', 3)}, sse {_num(p.steadystate_error, '', 3)}: {verdict}")
+
+
+def best_attempt(attempts: Sequence[Attempt], req: Requirements) -> Attempt | None:
+    """The successful attempt, else the closest failure (stable first, then smallest errors)."""
+    scored = []
+    for i, a in enumerate(attempts):
+        if a.performance is None:
+            continue
+        if a.success:
+            return a
+        err = normalised_errors(a.performance, req)
+        ts = err["settling_time_error"]
+        score = (0 if a.performance.stable else 1, (ts if ts is not None else 1e9) + abs(err["phase_margin_error"]), i)
+        scored.append((score, a))
+    return min(scored, key=lambda s: s[0])[1] if scored else None
+
+
+@dataclass
+class DesignMemory:
+    """The attempts of one design loop, rendered for the next prompt."""
+
+    names: Sequence[str]
+    attempts: list[Attempt] = field(default_factory=list)
+
+    def add(self, attempt: Attempt) -> None:
+        self.attempts.append(attempt)
+
+    def render(self) -> list[str]:
+        return [describe_attempt(i + 1, a, self.names) for i, a in enumerate(self.attempts)]

@@ -1,0 +1,108 @@
+"""The design loop with a scripted proposer: memory, feedback, budget, garbage answers."""
+
+import json
+
+import pytest
+
+from controlagent.agents.loop import Answer, LoopOptions, build_messages, run_design
+from controlagent.agents.specs import AGENTS
+from controlagent.memory import DesignMemory
+from controlagent.plant import parse_plant
+from controlagent.requirements import Requirements
+from controlagent.trace import TraceWriter, read_trace
+
+DEMO = parse_plant("19.95/(s+0.3897)")
+REQ = Requirements(71.54, 0.005, 3.726, 1e-4)
+
+
+class Scripted:
+    """Replays fixed answers and records the prompts it was shown."""
+
+    backend, model, adapter = "scripted", "script", None
+
+    def __init__(self, answers):
+        self.answers = list(answers)
+        self.prompts = []
+
+    def propose(self, messages, schema, context, options):
+        self.prompts.append(messages)
+        item = self.answers.pop(0)
+        if isinstance(item, str):
+            return Answer(item, None, "invalid JSON")
+        return Answer(json.dumps(item), item, None, 100, 20, 0.01)
+
+
+def ans(*p, design="try"):
+    return {"design": design, "parameter": list(p)}
+
+
+def test_memory_and_feedback_after_each_failure_kind():
+    script = Scripted([
+        ans(0.5, 3.16, design="slow start"),     # too slow
+        ans(40.0, 0.1, design="aggressive"),      # too fast and PM short
+        "garbage {",                              # unparsable
+        ans(-1.0, 3.0),                           # out of bounds
+        ans(3.0, 3.16, design="balanced"),        # success
+    ])
+    result = run_design(DEMO, REQ, script)
+    assert result.success and result.iterations == 5
+    p = [m[1]["content"] for m in script.prompts]
+    assert "No design has been tried yet." in p[0]
+    assert "#1 omega_L=0.5, beta_b=3.16" in p[1] and "longer than the allowed 3.726 s" in p[1]
+    assert "shorter than the allowed minimum 0.005 s" not in p[2]
+    assert "short of the required 71.54 deg" in p[2] or "shorter than the allowed" in p[2]
+    assert "not usable JSON" in p[3] and "#3 no parameters -> rejected" in p[3]
+    assert "omega_L = -1 is below its bound > 0" in p[4]
+    assert all(m[0]["content"].startswith("You are a control engineer designing a PI") for m in script.prompts)
+    assert result.best.parameter == [3.0, 3.16]
+
+
+def test_budget_exhaustion_returns_best_failed_design_with_reason():
+    script = Scripted([ans(0.5, 3.16), ans(1.0, 3.16), ans(0.2, 3.16)] + [ans(0.3, 3.16)] * 7)
+    result = run_design(DEMO, REQ, script)
+    assert not result.success and result.iterations == AGENTS[1].budget == 10
+    assert result.best.parameter == [1.0, 3.16]
+    assert "budget of 10 iteration(s) spent" in result.reason and "longer than the allowed" in result.reason
+
+
+def test_garbage_only_is_survived():
+    result = run_design(DEMO, REQ, Scripted(["x"] * 3), options=LoopOptions(max_iter=3))
+    assert not result.success and result.best is None and result.iterations == 3
+    assert "no usable design" in result.reason
+
+
+def test_ablation_switches_shape_the_prompt():
+    spec, mem = AGENTS[1], DesignMemory(AGENTS[1].knob_names)
+    full = build_messages(spec, DEMO, REQ, mem, LoopOptions())
+    bare = build_messages(spec, DEMO, REQ, mem, LoopOptions(instruction=False))
+    compact = build_messages(spec, DEMO, REQ, mem, LoopOptions(compact=True))
+    coeffs = build_messages(spec, DEMO, REQ, mem, LoopOptions(python_agent=False))
+    assert len(compact[0]["content"]) < len(full[0]["content"]) / 3
+    assert "omega_L" not in bare[0]["content"]
+    assert '"num"' in coeffs[1]["content"]
+    one = run_design(DEMO, REQ, Scripted([ans(0.5, 3.16)]), options=LoopOptions(iterate=False))
+    assert one.iterations == 1
+    nofb = Scripted([ans(0.5, 3.16), ans(3.0, 3.16)])
+    run_design(DEMO, REQ, nofb, options=LoopOptions(feedback=False))
+    assert "#1 omega_L=0.5" in nofb.prompts[1][1]["content"]
+    assert "What the last design got wrong" not in nofb.prompts[1][1]["content"]
+
+
+def test_no_python_agent_takes_coefficients():
+    script = Scripted([{"design": "PI by hand", "num": [0.1446, 0.1373], "den": [1, 0]}])
+    result = run_design(DEMO, REQ, script, options=LoopOptions(python_agent=False))
+    assert result.success and result.to_dict()["controller"]["den"] == [1.0, 0.0]
+
+
+def test_trace_records_every_iteration_and_the_final(tmp_path):
+    path = tmp_path / "trace.jsonl"
+    with TraceWriter(path) as tw:
+        run_design(DEMO, REQ, Scripted([ans(0.5, 3.16), "bad", ans(3.0, 3.16)]), trace=tw, task="demo")
+    recs = list(read_trace(path))
+    assert [r["kind"] for r in recs] == ["iteration"] * 3 + ["final"]
+    assert recs[0]["messages"][0]["role"] == "system" and recs[0]["metrics"]["stable"] is True
+    assert recs[1]["error"] and recs[1]["controller"] is None
+    assert recs[-1]["success"] and recs[-1]["iterations"] == 3
+    with path.open("a") as fh:
+        fh.write('{"trace_version": 1, "kind": "iter')
+    assert len(list(read_trace(path))) == 4
