@@ -1,0 +1,103 @@
+"""How well the rule-based expert engineer designs on generated ControlEval tasks.
+
+For each seed it generates the nine parametric task types, runs the expert's
+propose -> loop_shaping -> evaluate -> assess iteration up to the paper's budget per
+agent, and prints per type: success rate, mean iterations of successful runs, and how
+often a successful design also meets the task's gain-margin minimum.
+
+Run: ``python bench/expert_quality.py [--seeds 0 1 2] [--types first_order_unstable ...]
+[--show-failures] [--write DIR]``. ``--write`` saves the first seed's tasks with the
+knobs of each successful design as its witness.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import statistics
+import sys
+import time
+from pathlib import Path
+from typing import Sequence
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from controlagent.agents.loop import LoopOptions, run_design  # noqa: E402
+from controlagent.agents.proposers import ExpertProposer  # noqa: E402
+from controlagent.memory import Attempt  # noqa: E402
+from controlagent.plant import Plant  # noqa: E402
+from controlagent.requirements import Requirements  # noqa: E402
+from controleval.generate import generate  # noqa: E402
+from controleval.tasks import Task, save_tasks  # noqa: E402
+
+
+def run_expert(task: Task | tuple[Plant, Requirements], budget: int | None = None,
+               gain_margin: bool = False) -> tuple[bool, int, list[Attempt]]:
+    """Run the expert through the agent loop until the requirements hold or the budget
+    (the agent's own when None) is spent. A :class:`Task` is judged on its main
+    requirements, plus its gain-margin minimum when ``gain_margin`` is set."""
+    if isinstance(task, Task):
+        plant = task.plant
+        req = task.requirements_with_gain_margin() if gain_margin else task.requirements
+    else:
+        plant, req = task
+    result = run_design(plant, req, ExpertProposer(), options=LoopOptions(max_iter=budget))
+    return result.success, result.iterations, result.attempts
+
+
+def _show_failure(seed: int, task: Task, attempts: list[Attempt]) -> None:
+    print(f"FAIL seed {seed} {task.type} id {task.id}: {task.plant}; {task.requirements.describe()}")
+    for a in attempts[-3:]:
+        p = a.performance
+        desc = "invalid" if p is None else f"stable={p.stable} PM={p.phase_margin:.2f} Ts={p.settling_time}"
+        print(f"    {a.parameter} -> {desc}")
+
+
+def _row(name: str, runs: Sequence[tuple[Task, bool, int, list[Attempt]]]) -> str:
+    ok = [r for r in runs if r[1]]
+    iters = statistics.mean(r[2] for r in ok) if ok else float("nan")
+    gm = [r for r in ok if r[3][-1].performance.gain_margin >= (r[0].gain_margin_min or 0.0)]
+    return (f"{name:30s} {len(ok) / len(runs) * 100:6.1f}% {iters:6.2f} "
+            f"{len(gm) / len(runs) * 100:7.1f}% {len(runs):5d}")
+
+
+def main(argv: list[str] | None = None) -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
+    ap.add_argument("--types", nargs="*", default=None)
+    ap.add_argument("--n", type=int, default=50, help="tasks per type")
+    ap.add_argument("--show-failures", action="store_true")
+    ap.add_argument("--gain-margin", action="store_true", help="also require each task's gain_margin_min")
+    ap.add_argument("--write", default=None, help="save the first seed's tasks with witnesses here")
+    args = ap.parse_args(argv)
+    start = time.perf_counter()
+    per_type: dict[str, list[tuple[Task, bool, int, list[Attempt]]]] = {}
+    first_seed_tasks: dict[str, list[Task]] = {}
+    for seed in args.seeds:
+        tasks = generate(seed, args.n)
+        for ttype, items in tasks.items():
+            if args.types and ttype not in args.types:
+                continue
+            done = []
+            for t in items:
+                ok, k, att = run_expert(t, gain_margin=args.gain_margin)
+                per_type.setdefault(ttype, []).append((t, ok, k, att))
+                done.append(dataclasses.replace(t, witness=tuple(att[-1].parameter)) if ok else t)
+                if not ok and args.show_failures:
+                    _show_failure(seed, t, att)
+            if seed == args.seeds[0]:
+                first_seed_tasks[ttype] = done
+    wall = time.perf_counter() - start
+    print(f"{'type':30s} {'success':>7s} {'iters':>6s} {'+GM ok':>8s} {'tasks':>5s}")
+    for ttype, runs in per_type.items():
+        print(_row(ttype, runs))
+    every = [r for runs in per_type.values() for r in runs]
+    print(_row("overall", every))
+    print(f"seeds {args.seeds}, {len(every)} runs, wall {wall:.1f} s")
+    if args.write:
+        for path in save_tasks(first_seed_tasks, args.write):
+            print(path)
+
+
+if __name__ == "__main__":
+    main()
