@@ -1,0 +1,185 @@
+"""The 50 hand-curated higher-order ControlEval tasks (25 stable, 25 unstable).
+
+Each entry is a plant as an engineer writes it and the requirements we ask for. The
+set mixes real poles, lightly damped pairs, fast parasitic poles, integrators, minimum-
+and non-minimum-phase zeros, and one or two unstable poles. Every task is proven
+feasible by a witness design in the loop-shaping family, found and re-verified by
+:func:`find_witness`; tasks without one are not shipped.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from controlagent.analysis import evaluate
+from controlagent.errors import ControlAgentError
+from controlagent.loopshape import loop_shaping
+from controlagent.plant import Plant, parse_plant
+from controlagent.requirements import Requirements, assess
+
+# (plant, phase_margin_min, settling_time_min, settling_time_max, description)
+STABLE: list[tuple[str, float, float, float, str]] = [
+    ("225/(s^3+14.2s^2+46s+40)", 55, 0.3, 3.0, "three real poles, the paper's example"),
+    ("50/((s+1)(s+5)(s+10))", 50, 0.5, 4.0, "three real poles a decade apart"),
+    ("10/((s+0.5)(s+2)(s+4))", 55, 1.0, 8.0, "slow real poles"),
+    ("100/((s+2)(s^2+2s+25))", 45, 0.5, 6.0, "real pole and a damped pair at 5 rad/s"),
+    ("40/((s+1)(s^2+0.4s+16))", 45, 1.0, 10.0, "lightly damped pair (zeta 0.05) at 4 rad/s"),
+    ("8/((s+1)^3)", 50, 2.0, 15.0, "triple pole"),
+    ("1000/((s+10)(s+20)(s+50))", 50, 0.05, 0.6, "fast plant"),
+    ("5*(s+2)/((s+1)(s+3)(s+5))", 55, 0.3, 3.0, "minimum-phase zero"),
+    ("6*(1-0.5s)/((s+1)(s+2)(s+3))", 45, 2.0, 15.0, "right-half-plane zero at 2 rad/s"),
+    ("20/((s+1)(s+2)(s+3)(s+4))", 45, 1.5, 12.0, "four real poles"),
+    ("2/((s+0.2)(s+1)(s+5))", 55, 3.0, 30.0, "slow dominant pole"),
+    ("30/((s+3)(s^2+s+9))", 45, 0.5, 6.0, "damped pair at 3 rad/s"),
+    ("15*(s+1)/((s+0.5)(s+3)(s^2+2s+10))", 45, 0.5, 6.0, "zero and a damped pair, order four"),
+    ("400/((s+2)(s+10)(s+40))", 50, 0.2, 2.0, "parasitic pole at 40 rad/s"),
+    ("12/((s+2)(s^2+0.6s+9)(0.05s+1))", 45, 1.0, 12.0, "lightly damped pair plus a parasitic pole"),
+    ("3*(s+4)/((s+1)(s+2)(s+6))", 60, 0.5, 4.0, "zero near the fast pole"),
+    ("0.5/((s+0.1)(s+0.5)(s+2))", 50, 10.0, 80.0, "very slow plant"),
+    ("80/((s+4)^2 (s+5))", 50, 0.3, 3.0, "double pole"),
+    ("25/((s^2+2s+5)(s^2+4s+20))", 45, 0.5, 6.0, "two damped pairs"),
+    ("9*(s^2+0.2s+4)/((s+1)(s+3)(s^2+0.5s+6))", 45, 0.5, 8.0, "lightly damped zeros near poles"),
+    ("7/((s+1)(s+1.5)(s+2))", 55, 1.0, 10.0, "clustered poles"),
+    ("60/((s+5)(s+6)(s+0.8))", 55, 0.5, 5.0, "one slow, two fast poles"),
+    ("4*(2-s)/((s+2)(s+4)(s+1))", 45, 2.0, 20.0, "right-half-plane zero at 2 rad/s, order three"),
+    ("200/((s+1)(s+10)(s+20)(s+30))", 45, 0.5, 5.0, "dominant pole and three fast ones"),
+    ("18/((s+3)(s+0.6)(s^2+1.2s+36))", 45, 1.0, 12.0, "slow pole and a resonance at 6 rad/s"),
+]
+
+UNSTABLE: list[tuple[str, float, float, float, str]] = [
+    ("10/((s-1)(s+2)(s+5))", 45, 0.2, 3.0, "one unstable real pole"),
+    ("30/((s-2)(s+4)(s+10))", 45, 0.1, 2.0, "unstable pole at 2 rad/s"),
+    ("5/((s-0.5)(s+1)(s+3))", 45, 0.5, 6.0, "slow unstable pole"),
+    ("20/(s(s+2)(s+5))", 50, 0.5, 5.0, "integrator and two real poles"),
+    ("4/(s(s+1)(s+4))", 50, 1.0, 10.0, "integrator, slow plant"),
+    ("100/(s(s+5)(s+20))", 50, 0.2, 2.0, "integrator, fast plant"),
+    ("20*(s+1)/((s-1)(s-2)(s+10))", 35, 0.3, 4.0, "two unstable real poles and a zero"),
+    ("40/((s^2-0.4s+4)(s+8))", 40, 0.3, 4.0, "unstable pair at 2 rad/s"),
+    ("15*(s+1)/((s-1)(s+3)(s+6))", 50, 0.2, 3.0, "unstable pole with a stabilising zero"),
+    ("60/((s-3)(s+10)(s+15))", 45, 0.1, 1.5, "fast unstable pole"),
+    ("8/(s^2 (s+4))", 40, 1.0, 12.0, "double integrator"),
+    ("25*(s+0.5)/(s^2 (s+5))", 45, 0.5, 8.0, "double integrator with a zero"),
+    ("12/((s-0.2)(s+1)(s+2)(s+6))", 45, 1.0, 15.0, "order four with a slow unstable pole"),
+    ("80/((s-4)(s+8)(s+20))", 40, 0.1, 1.5, "unstable pole at 4 rad/s, fast plant"),
+    ("6/(s(s^2+2s+4))", 45, 1.0, 12.0, "integrator and a damped pair"),
+    ("9/((s-1)(s^2+3s+9))", 40, 0.5, 6.0, "unstable pole and a damped pair"),
+    ("35/((s-0.8)(s+2)(s+7))", 45, 0.3, 4.0, "unstable pole below the plant's corners"),
+    ("2*(s+2)/((s-1)(s-0.5)(s+4))", 40, 0.5, 8.0, "two unstable poles and a zero"),
+    ("10/(s(s-1)(s+6))", 40, 0.3, 5.0, "integrator and an unstable pole"),
+    ("45/((s-1.5)(s+3)(s+9))", 45, 0.2, 3.0, "unstable pole at 1.5 rad/s"),
+    ("3/((s-0.3)(s+0.6)(s+3))", 45, 1.0, 15.0, "slow unstable plant"),
+    ("150/((s-5)(s+15)(s+25))", 40, 0.05, 1.0, "very fast unstable pole"),
+    ("18*(s+3)/((s-2)(s+1)(s+5)(s+9))", 45, 0.2, 3.0, "order four, unstable pole and a zero"),
+    ("20*(s+1)/((s^2-s+2.5)(s+5))", 35, 0.3, 5.0, "unstable pair near 1.6 rad/s and a zero"),
+    ("7/(s(s+0.5)(s+3))", 50, 2.0, 20.0, "integrator with a slow pole"),
+]
+
+
+def _search(plant: Plant, req: Requirements, rng: np.random.Generator, tries: int) -> list[float] | None:
+    """Random search of the knobs (log-uniform) for a design meeting ``req``."""
+    ts_mid = (req.settling_time_min + req.settling_time_max) / 2
+    for _ in range(tries):
+        knobs = [float(4 / ts_mid * 10 ** rng.uniform(-1, 1.3)), float(10 ** rng.uniform(-0.5, 2)),
+                 float(10 ** rng.uniform(0, 2))]
+        try:
+            if assess(evaluate(plant, loop_shaping(plant, *knobs)), req).success:
+                return [float(f"{v:.6g}") for v in knobs]
+        except ControlAgentError:
+            continue
+    return None
+
+
+def find_witness(plant: Plant, req: Requirements, seed: int = 0, tries: int = 4000) -> list[float] | None:
+    """Knobs of a design that meets ``req``: the expert first, then a random search."""
+    from controlagent.agents.loop import run_design
+    from controlagent.agents.proposers import ExpertProposer
+
+    result = run_design(plant, req, ExpertProposer())
+    if result.success and result.best is not None:
+        return list(result.best.parameter)
+    return _search(plant, req, np.random.default_rng(seed), tries)
+
+
+def fastest_design(plant: Plant, pm: float, seed: int = 0, tries: int = 3000) -> tuple[list[float], float] | None:
+    """The quickest-settling design found by random search that is stable with PM >= pm."""
+    rng = np.random.default_rng(seed)
+    ts_guess = 4.0 / max(1e-3, float(np.max(np.abs(plant.poles))))
+    best: tuple[list[float], float] | None = None
+    for _ in range(tries):
+        knobs = [float(f"{v:.6g}") for v in (4 / ts_guess * 10 ** rng.uniform(-2, 1.5),
+                                               10 ** rng.uniform(-0.5, 2), 10 ** rng.uniform(0, 2))]
+        try:
+            perf = evaluate(plant, loop_shaping(plant, *knobs))
+        except ControlAgentError:
+            continue
+        if perf.stable and perf.phase_margin >= pm and perf.settling_time is not None:
+            if best is None or perf.settling_time < best[1]:
+                best = (knobs, perf.settling_time)
+    return best
+
+
+def curate(seed: int = 0) -> list[tuple[Plant, Requirements, str, str, list[float]]]:
+    """The 50 tasks with a witness each. A hand-set window that no design reaches is
+    widened around the fastest design found (to 1.5x its settling time), and that
+    widening is written into the task's description."""
+    out = []
+    for i, (plant, req, scenario, what) in enumerate(curated()):
+        witness = find_witness(plant, req, seed=seed + i, tries=1500)
+        if witness is None:
+            fast = fastest_design(plant, req.phase_margin_min + 1.0, seed=seed + i)
+            if fast is None:
+                continue
+            knobs, ts = fast
+            req = Requirements(req.phase_margin_min, min(req.settling_time_min, 0.2 * ts),
+                               float(f"{max(req.settling_time_max, 1.5 * ts):.4g}"), req.steadystate_error_max)
+            what += f" (window widened to {req.settling_time_max:g} s, the fastest found design settles in {ts:.3g} s)"
+            witness = knobs if assess(evaluate(plant, loop_shaping(plant, *knobs)), req).success else None
+            if witness is None:
+                continue
+        out.append((plant, req, scenario, what, witness))
+    return out
+
+
+def curated() -> list[tuple[Plant, Requirements, str, str]]:
+    """The 50 entries as (plant, requirements, scenario, description), stable first."""
+    out = []
+    for group, scenario in ((STABLE, "stable"), (UNSTABLE, "unstable")):
+        for text, pm, lo, hi, what in group:
+            out.append((parse_plant(text), Requirements(pm, lo, hi, 1e-4), scenario, f"{text}: {what}"))
+    return out
+
+
+def build_tasks(seed: int = 0) -> list:
+    """The curated set as :class:`controleval.tasks.Task` objects of type ``higher_order``.
+
+    Like every ControlEval task they also carry ``gain_margin_min ~ U(5, 10)`` dB and
+    ``overshoot_max ~ U(5, 20)`` %, drawn from ``seed``.
+    """
+    from controleval.tasks import Task
+
+    rng = np.random.default_rng(seed)
+    tasks = []
+    for i, (plant, req, scenario, what, witness) in enumerate(curate(seed)):
+        tasks.append(Task("higher_order", i, plant, req, gain_margin_min=float(f"{rng.uniform(5, 10):.6g}"),
+                          overshoot_max=float(f"{rng.uniform(5, 20):.6g}"), metadata=f"{scenario}: {what}", scenario="other",
+                          witness=tuple(witness)))
+    return tasks
+
+
+def main(argv: list[str] | None = None) -> None:
+    """``python -m controleval.higher_order --out DIR``: write higher_order_data.json."""
+    import argparse
+
+    from controleval.tasks import save_tasks
+
+    ap = argparse.ArgumentParser(description="Write the curated higher-order ControlEval tasks with witnesses.")
+    ap.add_argument("--out", required=True)
+    ap.add_argument("--seed", type=int, default=0)
+    args = ap.parse_args(argv)
+    tasks = build_tasks(args.seed)
+    save_tasks({"higher_order": tasks}, args.out)
+    print(f"wrote {len(tasks)} higher-order tasks to {args.out}")
+
+
+if __name__ == "__main__":
+    main()
