@@ -106,3 +106,30 @@ def test_trace_records_every_iteration_and_the_final(tmp_path):
     with path.open("a") as fh:
         fh.write('{"trace_version": 1, "kind": "iter')
     assert len(list(read_trace(path))) == 4
+
+
+class StubChat:
+    """A chat backend stand-in that always routes to one agent."""
+
+    name, model_id = "stub", "stub"
+
+    def __init__(self, agent):
+        self.agent = agent
+
+    def chat(self, messages, schema=None, **kw):
+        from types import SimpleNamespace
+        assert "specialists" in messages[0]["content"] and "19.95" in messages[1]["content"]
+        return SimpleNamespace(parsed={"summary": "s", "analysis": "a", "agent": self.agent})
+
+
+def test_router_cross_checks_the_llm_against_the_computed_class():
+    from controlagent.agents.router import route
+
+    agreed = route(DEMO, REQ, StubChat(1))
+    assert agreed.agent == 1 and agreed.agreed and agreed.llm_agent == 1
+    wrong = route(DEMO, REQ, StubChat(4))
+    assert wrong.agent == 1 and wrong.llm_agent == 4 and not wrong.agreed
+    trusted = route(DEMO, REQ, StubChat(4), trust_llm=True)
+    assert trusted.agent == 4 and trusted.computed_agent == 1
+    computed = route(parse_plant("8.79*exp(-0.14s)/(s+4)"), REQ)
+    assert computed.agent == 5 and "delay 0.14 s" in computed.analysis
