@@ -11,7 +11,7 @@ import math
 import re
 import sys
 from pathlib import Path
-from typing import Any, Optional
+from typing import Annotated, Any, Optional
 
 import typer
 
@@ -24,6 +24,23 @@ app = typer.Typer(
     add_completion=False,
 )
 app.add_typer(models_app, name="models")
+
+
+PmOption = Annotated[float, typer.Option("--pm", help="Minimum phase margin (deg).")]
+TsOption = Annotated[str, typer.Option("--ts", help="Settling-time window MIN:MAX (s).")]
+SseOption = Annotated[Optional[float], typer.Option("--sse", help="Maximum steady-state error for a unit step.")]
+GmOption = Annotated[Optional[float], typer.Option("--gm", help="Minimum gain margin (dB).")]
+OvershootOption = Annotated[Optional[float], typer.Option("--overshoot", help="Maximum overshoot (%).")]
+
+
+def parse_request(plant: str, pm: float, ts: str, sse: float | None, gm: float | None,
+                  overshoot: float | None) -> tuple[Any, Any]:
+    """Plant and requirements from the shared command-line options (raises ControlAgentError)."""
+    from controlagent.plant import parse_plant
+    from controlagent.requirements import Requirements, parse_ts_window
+
+    lo, hi = parse_ts_window(ts)
+    return parse_plant(plant), Requirements(pm, lo, hi, sse, gm, overshoot)
 
 
 def fail(message: str, code: int = 2) -> None:
@@ -77,31 +94,28 @@ def render_table(perf: Any, assessment: Any) -> str:
 
 @app.command()
 def evaluate(
-    plant: str = typer.Argument(..., help='Plant, e.g. "19.95/(s+0.3897)", "num=[1] den=[1 2] delay=0.1" or JSON.'),
-    omega_l: Optional[float] = typer.Option(None, "--omega-l", help="Loop-shaping crossover target omega_L [rad/s]."),
+    plant: Annotated[str, typer.Argument(help='Plant, e.g. "19.95/(s+0.3897)", "num=[1] den=[1 2] delay=0.1" or JSON.')],
+    pm: PmOption,
+    ts: TsOption,
+    omega_l: Optional[float] = typer.Option(None, "--omega-l", help="Loop-shaping crossover target omega_L (rad/s)."),
     beta_b: Optional[float] = typer.Option(None, "--beta-b", help="Integral boost shape beta_b (>= 0)."),
     beta_l: Optional[float] = typer.Option(None, "--beta-l", help="Lead ratio beta_l (>= 1); adds the lead term."),
     num: Optional[str] = typer.Option(None, "--num", help="Your own controller numerator, e.g. 1,2 (instead of the knobs)."),
     den: Optional[str] = typer.Option(None, "--den", help="Your own controller denominator, e.g. 1,0."),
-    pm: float = typer.Option(..., "--pm", help="Minimum phase margin [deg]."),
-    ts: str = typer.Option(..., "--ts", help="Settling-time window MIN:MAX [s]."),
-    sse: Optional[float] = typer.Option(None, "--sse", help="Maximum steady-state error for a unit step."),
-    gm: Optional[float] = typer.Option(None, "--gm", help="Minimum gain margin [dB]."),
-    overshoot: Optional[float] = typer.Option(None, "--overshoot", help="Maximum overshoot [%]."),
+    sse: SseOption = None,
+    gm: GmOption = None,
+    overshoot: OvershootOption = None,
     pade_order: int = typer.Option(5, "--pade-order", min=1, max=12, help="Padé order for a delay in the time domain."),
     plot: Optional[Path] = typer.Option(None, "--plot", help="Write bode.png and step.png into this directory."),
     as_json: bool = typer.Option(False, "--json", help="Print one JSON object instead of a table."),
 ) -> None:
     """Evaluate one controller on a plant against requirements (the Python computation agent)."""
     from controlagent.analysis import evaluate as run_eval
-    from controlagent.loopshape import LEAD_AGENTS, Controller, loop_shaping
-    from controlagent.plant import parse_plant
-    from controlagent.requirements import Requirements, assess, parse_ts_window
+    from controlagent.loopshape import Controller, loop_shaping
+    from controlagent.requirements import assess
 
     try:
-        g = parse_plant(plant)
-        lo, hi = parse_ts_window(ts)
-        req = Requirements(pm, lo, hi, sse, gm, overshoot)
+        g, req = parse_request(plant, pm, ts, sse, gm, overshoot)
         if num is not None or den is not None:
             if num is None or den is None:
                 fail("give both --num and --den for your own controller")
@@ -151,12 +165,12 @@ def evaluate(
 
 @app.command()
 def design(
-    plant: str = typer.Argument(..., help='Plant, e.g. "19.95/(s+0.3897)" (same syntax as evaluate).'),
-    pm: float = typer.Option(..., "--pm", help="Minimum phase margin [deg]."),
-    ts: str = typer.Option(..., "--ts", help="Settling-time window MIN:MAX [s]."),
-    sse: Optional[float] = typer.Option(None, "--sse", help="Maximum steady-state error for a unit step."),
-    gm: Optional[float] = typer.Option(None, "--gm", help="Minimum gain margin [dB]."),
-    overshoot: Optional[float] = typer.Option(None, "--overshoot", help="Maximum overshoot [%]."),
+    plant: Annotated[str, typer.Argument(help='Plant, e.g. "19.95/(s+0.3897)" (same syntax as evaluate).')],
+    pm: PmOption,
+    ts: TsOption,
+    sse: SseOption = None,
+    gm: GmOption = None,
+    overshoot: OvershootOption = None,
     backend: Optional[str] = typer.Option(None, "--backend", help="llamacpp | openai | expert (default: config, else llamacpp)."),
     model: Optional[str] = typer.Option(None, "--model", help="Registry name or GGUF path (default: the embedded model)."),
     adapter: Optional[str] = typer.Option(None, "--adapter", help="LoRA adapter: registry name or GGUF path."),
@@ -176,14 +190,12 @@ def design(
     from controlagent.agents.specs import AGENTS
     from controlagent.analysis import evaluate as run_eval
     from controlagent.memory import describe_attempt
-    from controlagent.plant import AGENT_CLASSES, parse_plant
-    from controlagent.requirements import Requirements, assess, parse_ts_window
+    from controlagent.plant import AGENT_CLASSES
+    from controlagent.requirements import assess
     from controlagent.trace import TraceWriter
 
     try:
-        g = parse_plant(plant)
-        lo, hi = parse_ts_window(ts)
-        req = Requirements(pm, lo, hi, sse, gm, overshoot)
+        g, req = parse_request(plant, pm, ts, sse, gm, overshoot)
     except ControlAgentError as exc:
         fail(str(exc))
         return
