@@ -16,6 +16,7 @@ from typing import Annotated, Any, Optional
 import typer
 
 from controlagent.cli_models import models_app
+from controleval.cli import eval_app
 from controlagent.errors import ControlAgentError
 
 app = typer.Typer(
@@ -24,6 +25,7 @@ app = typer.Typer(
     add_completion=False,
 )
 app.add_typer(models_app, name="models")
+app.add_typer(eval_app, name="eval")
 
 
 PmOption = Annotated[float, typer.Option("--pm", help="Minimum phase margin (deg).")]

@@ -2,6 +2,8 @@
 
 Every record carries ``"trace_version": 1`` and ``"kind"``:
 
+* ``"task"`` (benchmark runs, first record): ``type``, ``id``, ``trial``, ``method``,
+  ``plant``, ``requirements``, ``gain_margin_min``, ``overshoot_max``.
 * ``"route"``: ``task``, ``plant``, ``requirements``, ``computed_agent``, ``llm_agent``,
   ``agent`` (the one used), ``summary``, ``analysis``, ``backend``, ``model``.
 * ``"iteration"``: ``task``, ``agent``, ``backend``, ``model``, ``adapter``, ``iteration``

@@ -165,6 +165,22 @@ def realise(answer: Answer, spec: AgentSpec, plant: Plant, req: Requirements, py
     return Attempt(values, perf, assess(perf, req), controller, design)
 
 
+def trace_iteration(trace: TraceWriter, task: str | None, agent: int, proposer: Proposer, k: int,
+                    messages: list[dict[str, str]], answer: Answer, attempt: Attempt) -> None:
+    """Write one ``iteration`` record (schema in :mod:`controlagent.trace`)."""
+    trace.write("iteration", task=task, agent=agent, backend=proposer.backend, model=proposer.model,
+                adapter=proposer.adapter, iteration=k, messages=messages, raw_answer=answer.text,
+                parsed=answer.parsed if isinstance(answer.parsed, (dict, list)) else None,
+                parameter=attempt.parameter,
+                controller=attempt.controller.to_dict() if attempt.controller else None,
+                metrics=attempt.performance.to_dict() if attempt.performance else None,
+                verdicts=attempt.assessment.to_dict() if attempt.assessment else None,
+                success=attempt.success,
+                feedback=(attempt.assessment.feedback() if attempt.assessment else attempt.error) or "",
+                error=attempt.error, tokens={"prompt": answer.prompt_tokens, "completion": answer.completion_tokens},
+                seconds=answer.seconds)
+
+
 def run_design(
     plant: Plant,
     req: Requirements,
@@ -191,17 +207,7 @@ def run_design(
         ptok += answer.prompt_tokens
         ctok += answer.completion_tokens
         if trace is not None:
-            trace.write("iteration", task=task, agent=spec.number, backend=proposer.backend, model=proposer.model,
-                        adapter=proposer.adapter, iteration=k, messages=messages, raw_answer=answer.text,
-                        parsed=answer.parsed if isinstance(answer.parsed, (dict, list)) else None,
-                        parameter=attempt.parameter,
-                        controller=attempt.controller.to_dict() if attempt.controller else None,
-                        metrics=attempt.performance.to_dict() if attempt.performance else None,
-                        verdicts=attempt.assessment.to_dict() if attempt.assessment else None,
-                        success=attempt.success,
-                        feedback=(attempt.assessment.feedback() if attempt.assessment else attempt.error) or "",
-                        error=attempt.error, tokens={"prompt": answer.prompt_tokens, "completion": answer.completion_tokens},
-                        seconds=answer.seconds)
+            trace_iteration(trace, task, spec.number, proposer, k, messages, answer, attempt)
         if on_iteration is not None:
             on_iteration(k, attempt)
         if attempt.success:

@@ -1,0 +1,113 @@
+"""``controlagent eval``: run, report and compare ControlEval benchmark passes.
+
+Also runnable on its own as ``python -m controleval.cli``. Imports stay light here; the
+runner, the methods and matplotlib load inside the commands.
+"""
+
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+from typing import List, Optional
+
+import typer
+
+from controlagent.errors import ControlAgentError
+
+eval_app = typer.Typer(help="Run the ControlEval benchmark and report its scores.", no_args_is_help=True,
+                       add_completion=False)
+
+
+def _fail(message: str, code: int = 2) -> None:
+    typer.echo(f"error: {message}", err=True)
+    raise typer.Exit(code)
+
+
+def _types(text: Optional[str]) -> Optional[list[str]]:
+    return [t.strip() for t in text.split(",") if t.strip()] if text else None
+
+
+@eval_app.command("run")
+def run_command(
+    out: Path = typer.Option(..., "--out", help="Run directory (created, or resumed when it holds the same run)."),
+    tasks: str = typer.Option("builtin", "--tasks", help="'builtin' or a directory of <type>_data.json files."),
+    method: str = typer.Option("controlagent", "--method", help="controlagent, expert, pidtune, zero-shot, "
+                               "zero-shot-cot, few-shot, few-shot-cot, no-iteration, no-instruction, no-python, "
+                               "no-feedback."),
+    backend: Optional[str] = typer.Option(None, "--backend", help="llamacpp | openai (default: config or llamacpp)."),
+    model: Optional[str] = typer.Option(None, "--model", help="Registry name or GGUF path; the model name for openai."),
+    adapter: Optional[str] = typer.Option(None, "--adapter", help="LoRA adapter: registry name or GGUF path."),
+    base_url: Optional[str] = typer.Option(None, "--base-url", help="OpenAI-compatible server URL."),
+    api_key_env: Optional[str] = typer.Option(None, "--api-key-env", help="Name of the env variable with the API key."),
+    trials: int = typer.Option(1, "--trials", help="Trials per task (the paper uses 5)."),
+    types: Optional[str] = typer.Option(None, "--types", help="Comma-separated task types (default: all present)."),
+    limit: Optional[int] = typer.Option(None, "--limit", help="Only the first N tasks of each type."),
+    workers: int = typer.Option(1, "--workers", help="Parallel workers (processes; threads for openai)."),
+    seed: int = typer.Option(0, "--seed", help="Seed of the trials (sampling, pidtune crossover draws)."),
+    max_iter: Optional[int] = typer.Option(None, "--max-iter", help="Iteration budget (default: the agent's)."),
+    temperature: Optional[float] = typer.Option(None, "--temperature", help="Sampling temperature."),
+    max_tokens: Optional[int] = typer.Option(None, "--max-tokens", help="Token limit of one answer."),
+    compact: bool = typer.Option(False, "--compact", help="Short design instructions (small-context models)."),
+    quiet: bool = typer.Option(False, "--quiet", help="No progress bar."),
+) -> None:
+    """Run a method on ControlEval tasks; rerun the same command to resume after any interruption."""
+    from controleval.methods import RunConfig
+    from controleval.runner import load_task_set, run
+
+    config = RunConfig(method, backend, model, adapter, base_url, api_key_env, max_iter, seed, temperature,
+                       max_tokens, compact)
+    try:
+        config.check()
+        task_set = load_task_set(tasks)
+        if task_set.note:
+            typer.echo(f"note: {task_set.note}", err=True)
+        summary = run(task_set, config, out, trials=trials, types=_types(types), limit=limit, workers=workers,
+                      command=sys.argv, progress=None if quiet else sys.stderr)
+    except KeyboardInterrupt:
+        typer.echo(f"\ninterrupted; rerun the same command to resume {out}", err=True)
+        raise typer.Exit(130) from None
+    except ControlAgentError as exc:
+        _fail(str(exc))
+        return
+    typer.echo(f"{summary.done} row(s) run, {summary.skipped} already done, {summary.total} in all; "
+               f"results: {out / 'results.jsonl'}")
+
+
+@eval_app.command("report")
+def report_command(
+    runs: List[Path] = typer.Argument(..., help="One or more run directories."),
+    out: Optional[Path] = typer.Option(None, "--out", help="Markdown file (default: RUNDIR/report.md)."),
+) -> None:
+    """Write a markdown report (paper-style tables, plots beside it) for one or more runs."""
+    from controleval.report import write_report
+
+    try:
+        path = write_report(runs, out)
+    except ControlAgentError as exc:
+        _fail(str(exc))
+        return
+    typer.echo(f"report: {path}")
+
+
+@eval_app.command("compare")
+def compare_command(
+    runs: List[Path] = typer.Argument(..., help="Two or more run directories; differences are to the first."),
+    out: Optional[Path] = typer.Option(None, "--out", help="Also write the table to this file."),
+) -> None:
+    """Per-type ASR of several runs side by side, with differences to the first."""
+    from controleval.report import compare
+
+    if len(runs) < 2:
+        _fail("give at least two run directories to compare")
+    try:
+        text = compare(runs)
+    except ControlAgentError as exc:
+        _fail(str(exc))
+        return
+    if out is not None:
+        out.write_text(text, encoding="utf-8")
+    typer.echo(text)
+
+
+if __name__ == "__main__":
+    eval_app()

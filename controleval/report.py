@@ -1,0 +1,189 @@
+"""Markdown reports and plots of ControlEval runs, in the layout of the paper's tables.
+
+:func:`write_report` renders one or more run directories side by side with the paper's
+reference rows, and writes the convergence plots (PNG) next to the markdown file;
+:func:`compare` is the short per-type ASR table of several runs with differences.
+"""
+
+from __future__ import annotations
+
+import datetime as _dt
+import re
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Callable, Sequence
+
+from controleval import metrics
+from controleval.methods import Row
+from controleval.metrics import HEADINGS, OVERALL, Stats
+from controleval.runner import read_manifest, read_results
+from controleval.tasks import TASK_TYPES
+
+COLUMNS = list(TASK_TYPES) + [OVERALL]
+
+
+@dataclass(frozen=True)
+class RunData:
+    """A run directory read back: its manifest and rows."""
+
+    path: Path
+    manifest: dict[str, Any]
+    rows: list[Row]
+
+    @property
+    def label(self) -> str:
+        m = self.manifest
+        who = "" if m.get("backend") in ("expert", "none") else f" ({m.get('model')}"
+        who += f"+{m['adapter']}" if who and m.get("adapter") else ""
+        return f"{self.path.name}: {m.get('method')}" + (who + ")" if who else "")
+
+
+def load_run(path: str | Path) -> RunData:
+    """Read a run directory (manifest and complete rows)."""
+    path = Path(path)
+    return RunData(path, read_manifest(path), sorted(read_results(path).values(), key=lambda r: r.key))
+
+
+def _cell(v: float | None, digits: int = 1) -> str:
+    return "-" if v is None else f"{v:.{digits}f}"
+
+
+def _table(first: str, rows: Sequence[tuple[str, Sequence[str]]]) -> str:
+    head = [first] + [HEADINGS.get(c, c) for c in COLUMNS]
+    lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    lines += ["| " + " | ".join([name, *cells]) + " |" for name, cells in rows]
+    return "\n".join(lines)
+
+
+def _ours(runs: Sequence[RunData], pick: Callable[[Stats], float | None], field: str = "success",
+          digits: int = 1) -> list[tuple[str, list[str]]]:
+    out = []
+    for run in runs:
+        table = metrics.by_type(run.rows, field)
+        out.append((run.label, [_cell(pick(table[c]) if c in table else None, digits) for c in COLUMNS]))
+    return out
+
+
+def _paper(rows: dict[str, tuple[float | None, ...]], digits: int = 1) -> list[tuple[str, list[str]]]:
+    return [(f"paper: {name}", [_cell(v, digits) for v in values] + [_cell(metrics.paper_overall(values), digits)])
+            for name, values in rows.items()]
+
+
+def _slug(text: str) -> str:
+    return re.sub(r"[^A-Za-z0-9._-]+", "-", text).strip("-") or "run"
+
+
+def plot_errors(run: RunData, path: Path) -> Path | None:
+    """Mean settling-time and phase-margin errors per iteration, one line per type."""
+    curves = metrics.error_curves(run.path)
+    if not curves:
+        return None
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(1, 2, figsize=(11, 4), constrained_layout=True)
+    for ax, key, title in zip(axes, ("settling_time_error", "phase_margin_error"),
+                              ("settling-time error (%)", "phase-margin error (%)")):
+        for t, c in curves.items():
+            pts = [(k + 1, v) for k, v in enumerate(c[key]) if v is not None]
+            if pts:
+                ax.plot(*zip(*pts), marker="o", ms=3, label=t)
+        ax.set_xlabel("iteration")
+        ax.set_title(title)
+        ax.grid(alpha=0.3)
+    axes[1].legend(fontsize=7, loc="best")
+    fig.suptitle(f"{run.label}: mean normalised error per iteration")
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
+def plot_budget(run: RunData, path: Path) -> Path | None:
+    """ASR had the iteration budget been k, for k = 1..max, one line per type."""
+    curves = metrics.budget_curves(run.rows)
+    if not curves:
+        return None
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(7, 4.5), constrained_layout=True)
+    for t, c in curves.items():
+        ax.plot(range(1, len(c) + 1), c, marker="o", ms=3, label=t,
+                lw=2.5 if t == OVERALL else 1.2, color="black" if t == OVERALL else None)
+    ax.set_xlabel("iteration budget k")
+    ax.set_ylabel("ASR within k iterations (%)")
+    ax.set_ylim(-2, 102)
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=7, loc="lower right")
+    ax.set_title(f"{run.label}: success vs budget")
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
+def render(runs: Sequence[RunData], plots: dict[str, list[tuple[str, Path]]] | None = None) -> str:
+    """The markdown text of a report on ``runs`` (``plots``: run label -> (caption, file))."""
+    now = _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds")
+    parts = [f"# ControlEval report\n\nGenerated {now}.\n"]
+    info = ["| run | method | backend | model | adapter | trials | rows | tasks |", "|---|---|---|---|---|---|---|---|"]
+    for r in runs:
+        m = r.manifest
+        trials = len({row.trial for row in r.rows})
+        info.append(f"| {r.path.name} | {m.get('method')} | {m.get('backend')} | {m.get('model')} | "
+                    f"{m.get('adapter') or '-'} | {trials} | {len(r.rows)} | {m.get('tasks', {}).get('source')} |")
+    parts.append("\n".join(info))
+    parts.append("## Average success rate (ASR, %)\n\nMean over trials of the share of tasks solved. Rows marked "
+                 "*paper* are the published GPT-4o numbers (5 trials, 50 tasks per type), for reference.\n\n"
+                 + _table("method", _ours(runs, lambda s: s.asr) + _paper(metrics.PAPER_ASR)))
+    parts.append("## Solved in at least one trial (AgSR, %)\n\n"
+                 + _table("method", _ours(runs, lambda s: s.agsr) + _paper(metrics.PAPER_AGSR)))
+    parts.append("## Mean iterations of successful runs\n\n"
+                 + _table("method", _ours(runs, lambda s: s.mean_iterations, digits=2)
+                          + _paper(metrics.PAPER_ITERATIONS, digits=2)))
+    parts.append("## Cost per task\n\nTokens (prompt + completion) and wall seconds per row.\n\n"
+                 + _table("method", [(f"{n} tokens", c) for n, c in _ours(runs, lambda s: s.tokens_per_task, digits=0)]
+                          + [(f"{n} seconds", c) for n, c in _ours(runs, lambda s: s.seconds_per_task, digits=3)]))
+    parts.append("## With the gain-margin requirement (ASR, %)\n\nThe final design of each row checked again with "
+                 "the task's `gain_margin_min` added.\n\n"
+                 + _table("method", _ours(runs, lambda s: s.asr, field="success_gm") + _paper(metrics.PAPER_ASR_GM)))
+    if plots:
+        section = ["## Convergence\n\nNormalised errors (SPEC §3) averaged over the tasks of each type at every "
+                   "iteration (a finished run keeps its last value), and the ASR each iteration budget would give."]
+        for label, files in plots.items():
+            section.append(f"### {label}\n\n" + "\n\n".join(f"![{cap}]({p.name})" for cap, p in files))
+        parts.append("\n\n".join(section))
+    return "\n\n".join(parts) + "\n"
+
+
+def write_report(run_dirs: Sequence[str | Path], out: str | Path | None = None) -> Path:
+    """Write the markdown report (default ``RUNDIR/report.md``) and its PNG plots beside it."""
+    runs = [load_run(p) for p in run_dirs]
+    out = Path(out) if out is not None else runs[0].path / "report.md"
+    out.parent.mkdir(parents=True, exist_ok=True)
+    plots: dict[str, list[tuple[str, Path]]] = {}
+    for i, run in enumerate(runs):
+        stem = f"{out.stem}_{_slug(run.path.name)}" + (f"_{i}" if len(runs) > 1 else "")
+        made = [("errors", plot_errors(run, out.with_name(f"{stem}_errors.png"))),
+                ("ASR vs budget", plot_budget(run, out.with_name(f"{stem}_budget.png")))]
+        plots[run.label] = [(cap, p) for cap, p in made if p is not None]
+    out.write_text(render(runs, plots), encoding="utf-8")
+    return out
+
+
+def compare(run_dirs: Sequence[str | Path]) -> str:
+    """Per-type ASR of several runs side by side, with each run's difference to the first."""
+    runs = [load_run(p) for p in run_dirs]
+    tables = [metrics.by_type(r.rows) for r in runs]
+    head = ["type"] + [r.label for r in runs] + [f"Δ {r.path.name}" for r in runs[1:]]
+    lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    for t in COLUMNS:
+        vals = [tab[t].asr if t in tab else None for tab in tables]
+        if all(v is None for v in vals):
+            continue
+        diffs = ["-" if v is None or vals[0] is None else f"{v - vals[0]:+.1f}" for v in vals[1:]]
+        lines.append("| " + " | ".join([t, *(_cell(v) for v in vals), *diffs]) + " |")
+    return "ASR (%) per task type\n\n" + "\n".join(lines) + "\n"
