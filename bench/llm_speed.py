@@ -17,20 +17,14 @@ import time
 from collections.abc import Callable
 from typing import Any
 
+from controlagent.agents.specs import AGENTS
 from controlagent.llm.base import Message
 from controlagent.llm.grammar import schema_to_gbnf
 from controlagent.llm.llamacpp import LlamaCppBackend
 from controlagent.llm.runtime import extra_buffers_enabled, import_llama_cpp
 from controlagent.llm.schema import parse_answer, validate
 
-SCHEMA = {
-    "type": "object",
-    "properties": {
-        "design": {"type": "string", "maxLength": 400},
-        "parameter": {"type": "array", "items": {"type": "number"}, "minItems": 2, "maxItems": 3},
-    },
-    "required": ["design", "parameter"],
-}
+SCHEMA = AGENTS[1].schema()  # the schema a first-order agent asks for
 PREFIX = (
     "You are a control engineer designing loop-shaping controllers. For every plant you "
     "check stability margins, bandwidth, overshoot and settling time before answering. "

@@ -16,6 +16,7 @@ from typing import Annotated, Any, Optional
 import typer
 
 from controlagent.cli_models import models_app
+from controlagent.finetune.cli import finetune_app
 from controleval.cli import eval_app
 from controlagent.errors import ControlAgentError
 
@@ -26,6 +27,7 @@ app = typer.Typer(
 )
 app.add_typer(models_app, name="models")
 app.add_typer(eval_app, name="eval")
+app.add_typer(finetune_app, name="finetune")
 
 
 PmOption = Annotated[float, typer.Option("--pm", help="Minimum phase margin (deg).")]

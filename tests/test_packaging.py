@@ -9,7 +9,7 @@ import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
 DATA_DIRS = {"prompts": "controlagent/prompts", "models": "controlagent/registry",
-             "controleval/data": "controleval/data"}
+             "controleval/data": "controleval/data", "finetune/recipes": "controlagent/finetune/recipes"}
 
 
 @pytest.fixture(scope="module")

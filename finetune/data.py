@@ -1,0 +1,187 @@
+"""Teacher traces and the chat-format SFT dataset built from them.
+
+A training example is the exact chat one design iteration sent (``messages`` of an
+``iteration`` trace record) followed by the answer that was given (``raw_answer``) as
+the assistant turn. Only trajectories that ended in success are kept unless asked
+otherwise; identical (messages, answer) pairs are kept once; the train/validation split
+is by task, so no task contributes iterations to both sides.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import random
+import sys
+from collections import Counter
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Iterable, Sequence, TextIO
+
+from controlagent.errors import ControlAgentError
+from controlagent.trace import read_trace
+
+#: The seed of the evaluation task set (``controleval.runner.BUILTIN_SEED``); never trained on.
+EVAL_SEED = 0
+
+
+class FinetuneError(ControlAgentError):
+    """Bad fine-tuning input: a seed, a trace folder, a recipe or a checkpoint."""
+
+
+def run_teacher(seeds: Sequence[int], out: str | Path, *, compact: bool = True, types: Sequence[str] | None = None,
+                limit: int | None = None, n: int | None = None, workers: int = 1,
+                progress: TextIO | None | bool = True) -> list[Path]:
+    """Run the expert on ``generate(seed)`` tasks, one run directory per seed under `out`.
+
+    Each ``out/seed-<seed>`` is an ordinary eval run directory (``results.jsonl``,
+    ``traces/*.jsonl``, manifest), so it can be resumed and reported like any run.
+    """
+    from controleval.generate import TASKS_PER_TYPE, generate
+    from controleval.methods import RunConfig
+    from controleval.runner import BUILTIN_SEED, TaskSet, run
+
+    if not seeds:
+        raise FinetuneError("give at least one seed")
+    bad = [s for s in seeds if s in (EVAL_SEED, BUILTIN_SEED) or s < 0]
+    if bad:
+        raise FinetuneError(f"seed {bad[0]} is the evaluation set (or negative); train on other seeds, e.g. 1000+")
+    stream = sys.stderr if progress is True else (progress or None)
+    dirs = []
+    for seed in dict.fromkeys(seeds):
+        task_set = TaskSet(generate(seed, n or TASKS_PER_TYPE), f"generated-seed-{seed}")
+        run_dir = Path(out) / f"seed-{seed}"
+        run(task_set, RunConfig(method="expert", compact=compact), run_dir, types=types, limit=limit,
+            workers=workers, command=["controlagent", "finetune", "teacher", "--seeds", str(seed)], progress=stream)
+        dirs.append(run_dir)
+    return dirs
+
+
+@dataclass(frozen=True)
+class Example:
+    """One supervised example: a prompt chat and the assistant answer to learn."""
+
+    messages: list[dict[str, str]]
+    answer: str
+    task: str
+    agent: int
+    iteration: int
+    source: str
+
+    def to_row(self) -> dict[str, Any]:
+        return {"messages": [*self.messages, {"role": "assistant", "content": self.answer}], "task": self.task,
+                "agent": self.agent, "iteration": self.iteration, "source": self.source}
+
+
+def trace_files(run_dirs: Iterable[str | Path]) -> list[Path]:
+    """Every trace file under the given run directories (or trace files / trace folders)."""
+    files: list[Path] = []
+    for d in run_dirs:
+        p = Path(d)
+        if p.is_file():
+            files.append(p)
+        elif p.is_dir():
+            found = sorted(p.rglob("*.jsonl"))
+            found = [f for f in found if f.name != "results.jsonl"]
+            if not found:
+                raise FinetuneError(f"{p} holds no trace files")
+            files.extend(found)
+        else:
+            raise FinetuneError(f"no such run directory or trace file: {p}")
+    return files
+
+
+def _task_key(record: dict[str, Any] | None, path: Path) -> str:
+    """A task's identity from its content (plant, requirements, type), so seeds never collide."""
+    if record is None:
+        return f"file:{path.resolve()}"
+    ident = {k: record.get(k) for k in ("type", "plant", "requirements", "gain_margin_min", "overshoot_max")}
+    return hashlib.sha256(json.dumps(ident, sort_keys=True).encode()).hexdigest()[:16]
+
+
+def examples_from_trace(path: Path, include_failed: bool = False) -> list[Example]:
+    """The examples of one trace file: none when its trajectory failed (unless `include_failed`)."""
+    records = list(read_trace(path))
+    task_record = next((r for r in records if r["kind"] == "task"), None)
+    finals = [r for r in records if r["kind"] == "final"]
+    if not finals:
+        return []  # an unfinished trajectory teaches nothing reliable
+    if not include_failed and not finals[-1].get("success"):
+        return []
+    task = _task_key(task_record, path)
+    out = []
+    for r in records:
+        if r["kind"] != "iteration" or not isinstance(r.get("raw_answer"), str) or not r["raw_answer"]:
+            continue
+        msgs = [{"role": m["role"], "content": m["content"]} for m in r["messages"]]
+        out.append(Example(msgs, r["raw_answer"], task, int(r.get("agent") or 0), int(r.get("iteration") or 0),
+                           str(path)))
+    return out
+
+
+def dedupe(examples: Iterable[Example]) -> list[Example]:
+    """Keep the first of each identical (messages, answer) pair."""
+    seen: set[str] = set()
+    out = []
+    for ex in examples:
+        key = json.dumps([ex.messages, ex.answer], sort_keys=True)
+        if key not in seen:
+            seen.add(key)
+            out.append(ex)
+    return out
+
+
+def split_by_task(examples: Sequence[Example], validation: float, seed: int) -> tuple[list[Example], list[Example]]:
+    """Seeded train/validation split of whole tasks (at least one validation task when there are two)."""
+    if not 0 <= validation < 1:
+        raise FinetuneError(f"the validation fraction must be in [0, 1), got {validation}")
+    tasks = sorted({ex.task for ex in examples})
+    random.Random(seed).shuffle(tasks)
+    n_val = round(len(tasks) * validation)
+    if validation > 0 and n_val == 0 and len(tasks) >= 2:
+        n_val = 1
+    val_tasks = set(tasks[:n_val])
+    return [e for e in examples if e.task not in val_tasks], [e for e in examples if e.task in val_tasks]
+
+
+def _stats(examples: Sequence[Example]) -> dict[str, Any]:
+    n = len(examples)
+    return {
+        "examples": n,
+        "tasks": len({e.task for e in examples}),
+        "mean_prompt_chars": (sum(sum(len(m["content"]) for m in e.messages) for e in examples) / n) if n else 0.0,
+        "mean_answer_chars": (sum(len(e.answer) for e in examples) / n) if n else 0.0,
+        "per_agent": {str(k): v for k, v in sorted(Counter(e.agent for e in examples).items())},
+    }
+
+
+def build_dataset(run_dirs: Sequence[str | Path], out: str | Path, *, include_failed: bool = False,
+                  validation: float = 0.1, seed: int = 0) -> dict[str, Any]:
+    """Write a ``datasets.DatasetDict`` (train, validation) to `out` plus ``out/stats.json``."""
+    import datasets
+
+    files = trace_files(run_dirs)
+    raw = [ex for f in files for ex in examples_from_trace(f, include_failed)]
+    examples = dedupe(raw)
+    if not examples:
+        raise FinetuneError("no usable examples in the traces (no successful trajectory?)")
+    train, val = split_by_task(examples, validation, seed)
+    out = Path(out)
+    features = datasets.Features({
+        "messages": [{"role": datasets.Value("string"), "content": datasets.Value("string")}],
+        "task": datasets.Value("string"), "agent": datasets.Value("int64"),
+        "iteration": datasets.Value("int64"), "source": datasets.Value("string"),
+    })
+    dd = datasets.DatasetDict({
+        name: datasets.Dataset.from_dict({k: [e.to_row()[k] for e in part] for k in features}, features=features)
+        for name, part in (("train", train), ("validation", val)) if part  # an empty split cannot be reloaded
+    })
+    dd.save_to_disk(str(out))
+    stats = {
+        "trace_files": len(files), "examples_before_dedup": len(raw), "include_failed": include_failed,
+        "validation_fraction": validation, "seed": seed,
+        "sources": sorted({str(Path(d).resolve()) for d in run_dirs}),
+        "all": _stats(examples), "train": _stats(train), "validation": _stats(val),
+    }
+    (out / "stats.json").write_text(json.dumps(stats, indent=2) + "\n", encoding="utf-8")
+    return stats

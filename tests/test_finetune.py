@@ -1,0 +1,134 @@
+"""Fine-tuning: teacher traces → SFT dataset → LoRA steps → GGUF adapter → llama.cpp."""
+
+# ruff: noqa: F401, F811  (pytest fixtures are imported from llm_fixtures by name)
+
+from __future__ import annotations
+
+import importlib.util
+import json
+from pathlib import Path
+
+import pytest
+from llm_fixtures import SMOLLM2, isolated_home, needs_llama_cpp
+
+from controlagent.finetune.data import Example, FinetuneError, dedupe, run_teacher, split_by_task
+
+
+def _ex(task: str, i: int, answer: str = "a") -> Example:
+    return Example([{"role": "user", "content": f"{task}-{i}"}], answer, task, 1, i, "x")
+
+
+def test_split_is_by_task_and_seeded() -> None:
+    examples = [_ex(f"t{t}", i) for t in range(10) for i in range(3)]
+    train, val = split_by_task(examples, 0.3, seed=7)
+    assert {e.task for e in train}.isdisjoint({e.task for e in val})
+    assert len({e.task for e in val}) == 3 and len(train) + len(val) == 30
+    again = split_by_task(examples, 0.3, seed=7)
+    assert [e.task for e in again[1]] == [e.task for e in val]
+    assert split_by_task(examples[:3] + examples[3:6], 0.1, seed=0)[1]  # two tasks: one held out
+
+
+def test_dedupe_keeps_first_identical_pair() -> None:
+    a, b = _ex("t", 1), _ex("u", 1)
+    same_as_a = Example(a.messages, a.answer, "other", 2, 5, "y")
+    other_answer = Example(a.messages, "different", "t", 1, 1, "x")
+    assert dedupe([a, same_as_a, b, other_answer]) == [a, b, other_answer]
+
+
+def test_teacher_refuses_the_evaluation_seed(tmp_path: Path) -> None:
+    with pytest.raises(FinetuneError, match="evaluation"):
+        run_teacher([0], tmp_path)
+
+
+def test_teacher_traces_become_a_dataset(tmp_path: Path) -> None:
+    pytest.importorskip("datasets")
+    from controlagent.finetune.data import build_dataset
+
+    (run_dir,) = run_teacher([1234], tmp_path / "teacher", limit=2, progress=False)
+    assert (run_dir / "results.jsonl").is_file() and list((run_dir / "traces").glob("*.jsonl"))
+    first = json.loads(next((run_dir / "traces").glob("*.jsonl")).read_text().splitlines()[1])
+    assert first["messages"][0]["content"].startswith("Tune") or len(first["messages"][0]["content"]) < 2000
+    stats = build_dataset([run_dir, run_dir], tmp_path / "data", validation=0.25, seed=3)
+    assert stats["examples_before_dedup"] == 2 * stats["all"]["examples"]  # the same run twice dedups
+    assert stats["train"]["tasks"] + stats["validation"]["tasks"] == stats["all"]["tasks"]
+    import datasets
+
+    dd = datasets.load_from_disk(str(tmp_path / "data"))
+    row = dd["train"][0]
+    assert row["messages"][-1]["role"] == "assistant" and json.loads(row["messages"][-1]["content"])["parameter"]
+
+
+@pytest.mark.llm
+def test_training_prompt_is_the_inference_prompt(tmp_path: Path) -> None:
+    needs_llama_cpp()
+    from controlagent.finetune.prompt import PromptRenderer
+    from controlagent.llm.llamacpp import LlamaCppBackend
+
+    (run_dir,) = run_teacher([1235], tmp_path, limit=1, progress=False)
+    chats = [json.loads(line)["messages"] for f in sorted((run_dir / "traces").glob("*.jsonl"))
+             for line in f.read_text().splitlines() if json.loads(line)["kind"] == "iteration"]
+    renderer = PromptRenderer(SMOLLM2)
+    backend = LlamaCppBackend(SMOLLM2, n_ctx=2048)
+    for chat in chats[:4]:
+        prompt = renderer.render(chat)
+        assert prompt == backend.render_prompt(chat)
+        assert renderer.prompt_tokens(prompt) == backend._loaded().tokens(prompt)
+    encoded = renderer.encode([*chats[0], {"role": "assistant", "content": '{"design": "d", "parameter": [1]}'}], 2048)
+    n_prompt = len(renderer.prompt_tokens(renderer.render(chats[0])))
+    assert encoded["labels"][:n_prompt] == [-100] * n_prompt and encoded["labels"][-1] == renderer.eos_id
+
+
+def test_permute_rows_matches_llama_convention() -> None:
+    np = pytest.importorskip("numpy")
+    from controlagent.finetune.export import permute_rows
+
+    w = np.arange(8 * 3).reshape(8, 3)  # 2 heads of 4 rows: halves interleaved per head
+    p = permute_rows(w, 2)
+    assert [int(r[0]) // 3 for r in p] == [0, 2, 1, 3, 4, 6, 5, 7]
+
+
+def _overlap(a: str, b: str) -> float:
+    """Fraction of b's characters matched by a's common prefix with b."""
+    n = 0
+    for x, y in zip(a, b):
+        if x != y:
+            break
+        n += 1
+    return n / max(1, len(b))
+
+
+@pytest.mark.slow  # ~90 s on 2 cores (model load from GGUF + 24 LoRA steps)
+@pytest.mark.llm
+def test_lora_round_trip_moves_the_answer_toward_the_target(isolated_home: Path) -> None:
+    needs_llama_cpp()
+    for module in ("torch", "transformers", "peft", "datasets", "gguf"):
+        pytest.importorskip(module)
+    from controlagent.finetune.data import build_dataset
+    from controlagent.finetune.export import export, register
+    from controlagent.finetune.train import Recipe, train
+    from controlagent.llm.llamacpp import LlamaCppBackend
+
+    tmp = isolated_home
+    (run_dir,) = run_teacher([1236], tmp / "teacher", types=["first_order_stable_fast"], limit=1, progress=False)
+    build_dataset([run_dir], tmp / "data", validation=0.0)
+    recipe = Recipe(base=SMOLLM2, dataset=str(tmp / "data"), out=str(tmp / "run"), r=4, alpha=8.0, dropout=0.0,
+                    target_modules=["q_proj", "k_proj", "v_proj", "o_proj"], lr=3e-3, batch_size=1, max_steps=24,
+                    max_len=768, seed=0, checkpoint_every=12, limit=1)
+    final = train(recipe, progress=False)
+    meta = json.loads((final / "controlagent.json").read_text())
+    assert meta["losses"][-1] < meta["losses"][0] / 4
+    assert (tmp / "run" / "checkpoint-12" / "adapter_model.safetensors").is_file()
+    adapter = export(final, tmp / "adapter.gguf")
+    register("trained-lora", adapter, final)
+    assert json.loads(adapter.with_suffix(".provenance.json").read_text())["base"] == SMOLLM2
+
+    import datasets
+
+    row = datasets.load_from_disk(str(tmp / "data"))["train"][0]
+    prompt, target = row["messages"][:-1], row["messages"][-1]["content"]
+    n = len(target) // 6 + 40
+    base = LlamaCppBackend(SMOLLM2, n_ctx=2048).chat(prompt, temperature=0.0, max_tokens=n).text
+    tuned = LlamaCppBackend(SMOLLM2, n_ctx=2048, adapter="trained-lora").chat(prompt, temperature=0.0,
+                                                                               max_tokens=n).text
+    assert _overlap(tuned, target) > 0.5, (tuned, target)
+    assert _overlap(base, target) < 0.1, (base, target)
