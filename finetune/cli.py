@@ -24,7 +24,7 @@ def _fail(exc: Exception) -> None:
 
 @finetune_app.command("teacher")
 def teacher_command(
-    seeds: List[int] = typer.Option(..., "--seeds", help="Task-generator seeds (never 0, the evaluation set)."),
+    seeds: str = typer.Option(..., "--seeds", help="Comma-separated task-generator seeds, e.g. 1000,1001 (never 0, the evaluation set)."),
     out: Path = typer.Option(..., "--out", help="Folder for one run directory per seed."),
     compact: bool = typer.Option(True, "--compact/--full", help="Short design instructions (default) or full ones."),
     types: Optional[List[str]] = typer.Option(None, "--type", help="Task types (default all)."),
@@ -35,7 +35,12 @@ def teacher_command(
     from controlagent.finetune.data import run_teacher
 
     try:
-        for d in run_teacher(seeds, out, compact=compact, types=types, limit=limit, workers=workers):
+        seed_list = [int(x) for x in seeds.split(",") if x.strip()]
+    except ValueError:
+        _fail(ValueError(f"--seeds must be comma-separated integers, got {seeds!r}"))
+        return
+    try:
+        for d in run_teacher(seed_list, out, compact=compact, types=types, limit=limit, workers=workers):
             typer.echo(str(d))
     except (ControlAgentError, ValueError) as exc:
         _fail(exc)
