@@ -9,7 +9,6 @@ from __future__ import annotations
 import json
 import math
 import re
-import sys
 from pathlib import Path
 from typing import Annotated, Any, Optional
 
@@ -156,9 +155,8 @@ def evaluate(
         typer.echo(render_table(perf, result))
         for note in perf.notes:
             typer.echo(f"note: {note}")
-        if plant_delay_note := (f"note: time response uses a Padé-{pade_order} delay model; margins use the exact delay"
-                                if g.delay else ""):
-            typer.echo(plant_delay_note)
+        if g.delay:
+            typer.echo(f"note: time response uses a Padé-{pade_order} delay model; margins use the exact delay")
         typer.echo("")
         typer.echo("SUCCESS: every requirement holds." if result.success else
                    "FAILED: " + result.feedback())

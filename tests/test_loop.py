@@ -2,7 +2,6 @@
 
 import json
 
-import pytest
 
 from controlagent.agents.loop import Answer, LoopOptions, build_messages, run_design
 from controlagent.agents.specs import AGENTS

@@ -33,7 +33,7 @@ from controlagent.analysis import Performance
 from controlagent.loopshape import LEAD_AGENTS
 from controlagent.memory import Attempt
 from controlagent.plant import Plant
-from controlagent.requirements import Assessment, Requirements
+from controlagent.requirements import Requirements
 
 __all__ = ["Attempt", "Proposal", "propose"]
 OMEGA_MAX = 1e4
