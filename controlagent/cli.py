@@ -175,13 +175,15 @@ def design(
     overshoot: OvershootOption = None,
     backend: Optional[str] = typer.Option(None, "--backend", help="llamacpp | openai | expert (default: config, else llamacpp)."),
     model: Optional[str] = typer.Option(None, "--model", help="Registry name or GGUF path (default: the embedded model)."),
-    adapter: Optional[str] = typer.Option(None, "--adapter", help="LoRA adapter: registry name or GGUF path."),
+    adapter: Optional[str] = typer.Option(None, "--adapter", help="LoRA adapter: registry name or GGUF path "
+                                           "(default: the shipped agent on its base model; 'none' for the bare model)."),
     base_url: Optional[str] = typer.Option(None, "--base-url", help="OpenAI-compatible server URL (openai backend)."),
     api_key_env: Optional[str] = typer.Option(None, "--api-key-env", help="Name of the env variable holding the API key."),
     max_iter: Optional[int] = typer.Option(None, "--max-iter", min=1, help="Iteration budget (default: the agent's, 10/20/30)."),
     seed: int = typer.Option(0, "--seed", help="Sampling seed."),
     temperature: Optional[float] = typer.Option(None, "--temperature", help="Sampling temperature."),
-    compact: bool = typer.Option(False, "--compact", help="Use the short design instructions (small-context models)."),
+    compact: Optional[bool] = typer.Option(None, "--compact/--full", help="Short prompts (default for local llama.cpp "
+                                           "models and the shipped agent) or the full ones (default for HTTP models)."),
     trust_router: bool = typer.Option(False, "--trust-router", help="Use the LLM's routing even when it disagrees with the computed class."),
     out: Path = typer.Option(Path("design-out"), "--out", help="Folder for report.md, trace.jsonl, bode.png, step.png."),
     as_json: bool = typer.Option(False, "--json", help="Print one JSON object at the end (progress goes to stderr)."),
@@ -230,6 +232,8 @@ def design(
     def progress(k: int, attempt) -> None:
         say(describe_attempt(k, attempt, spec.knob_names))
 
+    if compact is None:
+        compact = proposer.backend == "llamacpp"
     options = LoopOptions(max_iter=max_iter, compact=compact, seed=seed, temperature=temperature)
     with TraceWriter(trace_path) as tw:
         tw.write("route", task=None, plant=g.to_dict(), requirements=req.to_dict(), backend=proposer.backend,

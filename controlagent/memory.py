@@ -55,6 +55,17 @@ def describe_attempt(i: int, a: Attempt, names: Sequence[str]) -> str:
             f"overshoot {_num(p.overshoot, '%', 3)}, sse {_num(p.steadystate_error, '', 3)}: {verdict}")
 
 
+def brief_attempt(i: int, a: Attempt) -> str:
+    """A compact memory line, e.g. ``#2 [3, 3.16] PM 79.8 deg, Ts 2.99 s``."""
+    knobs = "[" + ", ".join(f"{v:.4g}" for v in a.parameter) + "]"
+    if a.performance is None:
+        return f"#{i} {knobs} rejected: {a.error}"
+    p = a.performance
+    if not p.stable:
+        return f"#{i} {knobs} unstable"
+    return f"#{i} {knobs} PM {_num(p.phase_margin, ' deg')}, Ts {_num(p.settling_time, ' s')}"
+
+
 def best_attempt(attempts: Sequence[Attempt], req: Requirements) -> Attempt | None:
     """The successful attempt, else the closest failure (stable first, then smallest errors)."""
     scored = []
@@ -80,5 +91,7 @@ class DesignMemory:
     def add(self, attempt: Attempt) -> None:
         self.attempts.append(attempt)
 
-    def render(self) -> list[str]:
+    def render(self, compact: bool = False) -> list[str]:
+        if compact:
+            return [brief_attempt(i + 1, a) for i, a in enumerate(self.attempts)]
         return [describe_attempt(i + 1, a, self.names) for i, a in enumerate(self.attempts)]

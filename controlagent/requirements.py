@@ -58,6 +58,18 @@ class Requirements:
             parts.append(f"overshoot <= {self.overshoot_max:g}%")
         return "closed-loop stable, " + ", ".join(parts)
 
+    def brief(self) -> str:
+        """The compact prompts' line, e.g. ``stable, PM >= 60 deg, Ts in [0.5, 3] s, sse <= 0.0001``."""
+        parts = [f"stable, PM >= {self.phase_margin_min:.4g} deg",
+                 f"Ts in [{self.settling_time_min:.4g}, {self.settling_time_max:.4g}] s"]
+        if self.steadystate_error_max is not None:
+            parts.append(f"sse <= {self.steadystate_error_max:.4g}")
+        if self.gain_margin_min is not None:
+            parts.append(f"GM >= {self.gain_margin_min:.4g} dB")
+        if self.overshoot_max is not None:
+            parts.append(f"overshoot <= {self.overshoot_max:.4g}%")
+        return ", ".join(parts)
+
 
 def _finite(name: str, v: Any) -> float:
     if isinstance(v, bool) or not isinstance(v, numbers.Real) or not math.isfinite(v):
@@ -122,6 +134,29 @@ class Assessment:
     def feedback(self) -> str:
         """The failure sentences the next design iteration reads (empty on success)."""
         return " ".join(v.message for v in self.verdicts.values() if not v.ok)
+
+    def brief(self) -> str:
+        """The failures in a few words with their numbers, for compact prompts."""
+        out = []
+        for key in self.failed:
+            v = self.verdicts[key]
+            m = v.measured
+            if key == "stability":
+                out.append("unstable")
+            elif key == "settling_time":
+                if m is None:
+                    out.append("never settles")
+                else:
+                    lo, hi = (float(x) for x in v.required.removeprefix("in [").removesuffix("] s").split(", "))
+                    slow = "longer" in v.message  # the verdict knows the side; the printed window is rounded
+                    out.append(f"Ts {m:.4g} s > {hi:.4g} s, too slow" if slow else f"Ts {m:.4g} s < {lo:.4g} s, too fast")
+            elif m is None:
+                out.append(f"{key.replace('_', ' ')} undefined")
+            else:
+                name = {"phase_margin": "PM", "steadystate_error": "sse", "gain_margin": "GM"}.get(key, key)
+                out.append(f"{name} {m:.4g} short of {v.required}" if v.required.startswith(">=") else
+                           f"{name} {m:.4g} over {v.required}")
+        return "; ".join(out)
 
     def to_dict(self) -> dict[str, Any]:
         def val(x: Any) -> Any:

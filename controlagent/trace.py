@@ -10,7 +10,9 @@ Every record carries ``"trace_version": 1`` and ``"kind"``:
   (1-based), ``messages`` (the exact chat sent), ``raw_answer``, ``parsed``,
   ``parameter``, ``controller`` ({num, den} or null), ``metrics`` (as ``evaluate
   --json``, or null), ``verdicts``, ``success``, ``feedback`` (the failure sentences the
-  next prompt carries), ``error``, ``tokens`` ({prompt, completion}), ``seconds``.
+  next prompt carries), ``error``, ``tokens`` ({prompt, completion}), ``seconds``,
+  ``teach`` (false for a teacher's deliberately wrong start, which is never trained on;
+  added within version 1, so a missing field reads as true).
 * ``"final"``: ``task``, ``agent``, ``success``, ``iterations``, ``parameter``,
   ``controller``, ``metrics``, ``verdicts``, ``reason``, ``tokens``, ``seconds``.
 

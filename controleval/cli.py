@@ -27,16 +27,25 @@ def _types(text: Optional[str]) -> Optional[list[str]]:
     return [t.strip() for t in text.split(",") if t.strip()] if text else None
 
 
+def _local_llm(method: str, backend: str | None) -> bool:
+    """Whether a method runs an in-process llama.cpp model (which gets the compact prompts)."""
+    from controlagent.config import load_config
+    from controleval.methods import get_method
+
+    return get_method(method).llm and (backend or load_config().backend) == "llamacpp"
+
+
 @eval_app.command("run")
 def run_command(
     out: Path = typer.Option(..., "--out", help="Run directory (created, or resumed when it holds the same run)."),
     tasks: str = typer.Option("builtin", "--tasks", help="'builtin' or a directory of <type>_data.json files."),
     method: str = typer.Option("controlagent", "--method", help="controlagent, expert, pidtune, zero-shot, "
                                "zero-shot-cot, few-shot, few-shot-cot, no-iteration, no-instruction, no-python, "
-                               "no-feedback."),
+                               "no-feedback, no-table."),
     backend: Optional[str] = typer.Option(None, "--backend", help="llamacpp | openai (default: config or llamacpp)."),
     model: Optional[str] = typer.Option(None, "--model", help="Registry name or GGUF path; the model name for openai."),
-    adapter: Optional[str] = typer.Option(None, "--adapter", help="LoRA adapter: registry name or GGUF path."),
+    adapter: Optional[str] = typer.Option(None, "--adapter", help="LoRA adapter: registry name or GGUF path "
+                                           "(default: the shipped agent on its base model; 'none' for the bare model)."),
     base_url: Optional[str] = typer.Option(None, "--base-url", help="OpenAI-compatible server URL."),
     api_key_env: Optional[str] = typer.Option(None, "--api-key-env", help="Name of the env variable with the API key."),
     trials: int = typer.Option(1, "--trials", help="Trials per task (the paper uses 5)."),
@@ -47,16 +56,19 @@ def run_command(
     max_iter: Optional[int] = typer.Option(None, "--max-iter", help="Iteration budget (default: the agent's)."),
     temperature: Optional[float] = typer.Option(None, "--temperature", help="Sampling temperature."),
     max_tokens: Optional[int] = typer.Option(None, "--max-tokens", help="Token limit of one answer."),
-    compact: bool = typer.Option(False, "--compact", help="Short design instructions (small-context models)."),
+    compact: Optional[bool] = typer.Option(None, "--compact/--full", help="Short prompts (default for local llama.cpp "
+                                           "models, which the shipped agent was trained on) or full ones."),
     quiet: bool = typer.Option(False, "--quiet", help="No progress bar."),
 ) -> None:
     """Run a method on ControlEval tasks; rerun the same command to resume after any interruption."""
     from controleval.methods import RunConfig
     from controleval.runner import load_task_set, run
 
-    config = RunConfig(method, backend, model, adapter, base_url, api_key_env, max_iter, seed, temperature,
-                       max_tokens, compact)
     try:
+        if compact is None:
+            compact = _local_llm(method, backend)
+        config = RunConfig(method, backend, model, adapter, base_url, api_key_env, max_iter, seed, temperature,
+                           max_tokens, compact)
         config.check()
         task_set = load_task_set(tasks)
         if task_set.note:

@@ -9,13 +9,19 @@ feasible by a witness design in the loop-shaping family, found and re-verified b
 
 from __future__ import annotations
 
+import math
+from typing import TYPE_CHECKING
+
 import numpy as np
 
-from controlagent.analysis import evaluate
+from controlagent.analysis import Performance, evaluate
 from controlagent.errors import ControlAgentError
 from controlagent.loopshape import loop_shaping
 from controlagent.plant import Plant, parse_plant
 from controlagent.requirements import Requirements, assess
+
+if TYPE_CHECKING:
+    from controleval.tasks import Task
 
 # (plant, phase_margin_min, settling_time_min, settling_time_max, description)
 STABLE: list[tuple[str, float, float, float, str]] = [
@@ -163,6 +169,190 @@ def build_tasks(seed: int = 0) -> list:
         tasks.append(Task("higher_order", i, plant, req, gain_margin_min=float(f"{rng.uniform(5, 10):.6g}"),
                           overshoot_max=float(f"{rng.uniform(5, 20):.6g}"), metadata=f"{scenario}: {what}", scenario="other",
                           witness=tuple(witness)))
+    return tasks
+
+
+# --------------------------------------------------------------------------- training tasks
+
+#: Training seeds start here; seed 0 and the curated set above are the evaluation data.
+TRAINING_SEED_MIN = 1000
+_PLANT_DRAWS = 40  # plants drawn per task before giving up (a generator bug, not bad luck)
+_SEARCH_TRIES = 120  # random designs measured per plant (none feasible: the plant is redrawn)
+_REFINE_TRIES = 80  # local steps towards the target settling time
+_TARGET_SPREAD = 10.0  # a witness settles within this factor of the target, else the plant is redrawn
+_PM_SLACK = 0.5  # deg a witness keeps above PM_min, so rounding never decides feasibility
+
+
+def _sig(x: float, digits: int = 6) -> float:
+    """Round to ``digits`` significant digits (``+ 0.0`` turns ``-0.0`` into ``0.0``)."""
+    return float(f"{x:.{digits}g}") + 0.0
+
+
+def _draw_plant(rng: np.random.Generator, unstable: bool) -> tuple[Plant, str]:
+    """One random plant of order 3 or 4 and a phrase saying what it is made of.
+
+    Stable plants: real poles over 1-2 decades from a slowest corner ``w0``, often a damped
+    pair (zeta 0.05-0.7) inside that spread, sometimes a minimum-phase zero or a right-half-
+    plane zero 3-10x above the fastest pole. Unstable plants add an integrator, an
+    unstable real pole or an unstable pair below the stable corners. ``|G(0)|`` (for an
+    integrator ``|s G(s)|`` at 0) is ``10^U(0, 2)``; coefficients have six digits.
+    """
+    order = int(rng.integers(3, 5))
+    w0 = 10 ** rng.uniform(-0.7, 1.0)
+    span = rng.uniform(1.0, 2.0)
+    kind = str(rng.choice(["integrator", "real", "pair"], p=[0.35, 0.4, 0.25])) if unstable else "none"
+    slots = order - {"none": 0, "integrator": 1, "real": 1, "pair": 2}[kind]
+    den = np.array([1.0, 0.0]) if kind == "integrator" else np.array([1.0])
+    first = ["integrator"] if kind == "integrator" else []
+    parts: list[str] = []
+    pair_wn = 0.0
+    if (slots >= 3 or (slots == 2 and rng.random() < 0.5)) and rng.random() < 0.5:
+        pair_wn, zeta = w0 * 10 ** rng.uniform(0.0, span), rng.uniform(0.05, 0.7)
+        den = np.convolve(den, [1.0, 2 * zeta * pair_wn, pair_wn**2])
+        parts.append(f"damped pair (zeta {zeta:.2f}) at {pair_wn:.3g} rad/s")
+        slots -= 2
+    if slots > 0:  # the slowest at w0, the fastest at w0 10^span, the rest in between
+        logs = [0.0] + ([span] if slots > 1 else []) + rng.uniform(0.0, span, max(0, slots - 2)).tolist()
+        for x in sorted(logs):
+            den = np.convolve(den, [1.0, w0 * 10**x])
+        parts.insert(0, f"{slots} real poles from {w0:.3g} rad/s over {span:.2g} decades" if slots > 1
+                     else f"real pole at {w0:.3g} rad/s")
+    w_lo = w0 if slots > 0 else pair_wn
+    w_hi = max(w0 * 10 ** span if slots > 1 else w0, pair_wn)
+    if kind == "real":
+        p = w_lo * 10 ** rng.uniform(-1.0, -0.15)
+        den = np.convolve(den, [1.0, -p])
+        first.append(f"unstable pole at {p:.3g} rad/s")
+    elif kind == "pair":
+        wn, zeta = w_lo * 10 ** rng.uniform(-1.0, -0.4), rng.uniform(0.05, 0.35)
+        den = np.convolve(den, [1.0, -2 * zeta * wn, wn**2])
+        first.append(f"unstable pair (zeta -{zeta:.2f}) at {wn:.3g} rad/s")
+    num = np.array([1.0])
+    u = rng.random()
+    if not unstable and u < 0.15:
+        z = w_hi * 10 ** rng.uniform(0.5, 1.0)
+        num = np.array([-1.0 / z, 1.0])
+        parts.append(f"right-half-plane zero at {z:.3g} rad/s")
+    elif u > 0.7:
+        z = w0 * 10 ** rng.uniform(-0.3, span)
+        num = np.array([1.0 / z, 1.0])
+        parts.append(f"minimum-phase zero at {z:.3g} rad/s")
+    low = den[-2] if kind == "integrator" else den[-1]
+    gain = 10 ** rng.uniform(0.0, 2.0) * abs(low)
+    plant = Plant.from_coeffs([_sig(c) for c in gain * num], [_sig(c) for c in den])
+    return plant, ", ".join(first + parts)
+
+
+def _feasible(plant: Plant, knobs: list[float], pm: float) -> Performance | None:
+    """The measured loop when it is stable, keeps ``PM >= pm + 0.5``, settles and has no error."""
+    try:
+        perf = evaluate(plant, loop_shaping(plant, *knobs))
+    except ControlAgentError:
+        return None
+    ok = (perf.stable and perf.phase_margin >= pm + _PM_SLACK and perf.settling_time is not None
+          and math.isfinite(perf.settling_time) and perf.settling_time > 0
+          and perf.steadystate_error is not None and perf.steadystate_error <= 1e-6)
+    return perf if ok else None
+
+
+def _random_witness(plant: Plant, pm: float, rng: np.random.Generator) -> tuple[list[float], Performance] | None:
+    """A feasible loop-shaping design settling near a time drawn from the plant's own scale.
+
+    The target is ``T0 = c / w_slow`` with ``c`` log-uniform in [0.5, 5] and ``w_slow`` the
+    slowest nonzero pole magnitude: where the curated windows sit. ``_SEARCH_TRIES`` log-uniform knob sets
+    (crossover over the plant's corner frequencies) find feasible designs, and
+    ``_REFINE_TRIES`` log-normal steps from the one settling nearest ``T0`` close in on
+    it. None when no design is feasible or none settles within ``_TARGET_SPREAD`` of
+    ``T0`` (a plant this family can only control far slower than its own poles).
+    """
+    poles = [abs(r) for r in plant.poles if abs(r) > 0]
+    mags = poles + [abs(r) for r in plant.zeros if abs(r) > 0]
+    lo, hi = math.log10(min(mags) / 10), math.log10(max(mags) * 3)
+    target = math.log(10 ** rng.uniform(math.log10(0.5), math.log10(5.0)) / min(poles))
+
+    def miss(kp: tuple[list[float], Performance]) -> float:
+        return abs(math.log(kp[1].settling_time) - target)
+
+    best: tuple[list[float], Performance] | None = None
+    for _ in range(_SEARCH_TRIES):
+        knobs = [_sig(10 ** rng.uniform(lo, hi)), _sig(10 ** rng.uniform(-0.5, 2)), _sig(10 ** rng.uniform(0, 2))]
+        perf = _feasible(plant, knobs, pm)
+        if perf is not None and (best is None or miss((knobs, perf)) < miss(best)):
+            best = (knobs, perf)
+    if best is None:
+        return None
+    for _ in range(_REFINE_TRIES):
+        w, bb, bl = (k * 10 ** rng.normal(0.0, 0.15) for k in best[0])
+        knobs = [_sig(min(w, 1e4)), _sig(min(bb, 100.0)), _sig(min(max(bl, 1.0), 100.0))]
+        perf = _feasible(plant, knobs, pm)
+        if perf is not None and miss((knobs, perf)) < miss(best):
+            best = (knobs, perf)
+    return best if miss(best) <= math.log(_TARGET_SPREAD) else None
+
+
+def training_tasks(seed: int, n: int = 50) -> list[Task]:
+    """Random higher-order tasks for fine-tuning data, each proven feasible by a witness.
+
+    The curated 50 are the evaluation set; these come from a separate seed range so a
+    student model is never trained on what it is scored on. Even ids are stable plants,
+    odd ids unstable (integrator, unstable pole or pair), orders 3 and 4.
+
+    Parameters
+    ----------
+    seed : int
+        Training seed, ``>= 1000`` (:data:`TRAINING_SEED_MIN`); the same seed gives the
+        same tasks on the same machine.
+    n : int
+        Number of tasks.
+
+    Returns
+    -------
+    list of Task
+        Type ``higher_order``, ids ``0..n-1``, scenario ``other``. ``PM_min`` is a whole
+        number from U(40, 60); the settling window is ``[Ts*/U(2, 4), Ts* U(2, 4)]``
+        around the settling time ``Ts*`` of the witness (a feasible loop-shaping design
+        settling near a time drawn from the plant's own scale, stored as ``witness``);
+        steady-state error <= 1e-4; gain margin and overshoot limits drawn as in
+        :func:`build_tasks`. Plants without such a witness are redrawn.
+
+    Raises
+    ------
+    ValueError
+        For ``seed < 1000`` or ``n < 0``.
+    """
+    from controleval.tasks import Task
+
+    if seed < TRAINING_SEED_MIN:
+        raise ValueError(f"training seeds start at {TRAINING_SEED_MIN}; seed 0 and the curated set are the "
+                         f"evaluation data (got seed {seed})")
+    if n < 0:
+        raise ValueError(f"n must be >= 0, got {n}")
+    rng = np.random.default_rng(seed)
+    curated_plants = {(p.num, p.den) for p, *_ in curated()}
+    tasks = []
+    for i in range(n):
+        unstable = i % 2 == 1
+        for _ in range(_PLANT_DRAWS):
+            plant, what = _draw_plant(rng, unstable)
+            pm = float(round(rng.uniform(40, 60)))
+            search = np.random.default_rng(int(rng.integers(2**63)))
+            if plant.is_stable == unstable or (plant.num, plant.den) in curated_plants:
+                continue
+            found = _random_witness(plant, pm, search)
+            if found is None:
+                continue
+            knobs, perf = found
+            ts = perf.settling_time
+            req = Requirements(pm, _sig(ts / rng.uniform(2, 4), 3), _sig(ts * rng.uniform(2, 4), 3), 1e-4)
+            if assess(evaluate(plant, loop_shaping(plant, *knobs)), req).success:
+                break
+        else:
+            raise RuntimeError(f"no feasible plant in {_PLANT_DRAWS} draws for training task {i} (seed {seed})")
+        group = "unstable" if unstable else "stable"
+        tasks.append(Task("higher_order", i, plant, req, gain_margin_min=_sig(rng.uniform(5, 10)),
+                          overshoot_max=_sig(rng.uniform(5, 20)),
+                          metadata=f"{group}: {plant}: random training plant ({what}); witness settles in {ts:.3g} s",
+                          scenario="other", witness=tuple(knobs)))
     return tasks
 
 

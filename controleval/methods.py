@@ -63,6 +63,7 @@ METHODS: dict[str, Method] = {m.name: m for m in (
     Method("no-instruction", "loop", "agent loop without the design instruction", LoopOptions(instruction=False)),
     Method("no-python", "loop", "agent loop where the LLM computes K(s) itself", LoopOptions(python_agent=False)),
     Method("no-feedback", "loop", "agent loop with memory but no failure messages", LoopOptions(feedback=False)),
+    Method("no-table", "loop", "agent loop without Python's table of candidate designs", LoopOptions(table=False)),
     Method("zero-shot", "oneshot", "one call asking for the coefficients of K(s)"),
     Method("zero-shot-cot", "oneshot", "one call, reasoning first, then the coefficients", cot=True),
     Method("few-shot", "oneshot", "one call with two solved tasks of the same type", few_shot=True),
@@ -99,6 +100,7 @@ class RunConfig:
     max_tokens: int | None = None
     compact: bool = False
     n_threads: int | None = None
+    perturb: float = 0.0
 
     def check(self) -> Method:
         """The method, after refusing LLM options on methods that use no language model."""
@@ -110,6 +112,8 @@ class RunConfig:
                      if getattr(self, k) is not None]
             if given:
                 raise MethodError(f"method {method.name!r} uses no language model; drop {', '.join(given)}")
+        if self.perturb and method.name != "expert":
+            raise MethodError("perturbed first answers are a teacher option of --method expert")
         if self.max_iter is not None and self.max_iter < 1:
             raise MethodError(f"--max-iter must be at least 1, got {self.max_iter}")
         return method
@@ -234,7 +238,7 @@ class Solver:
         if self.method.name == "expert":
             from controlagent.agents.proposers import ExpertProposer
 
-            self.proposer = ExpertProposer()
+            self.proposer = ExpertProposer(config.perturb, config.seed)
         elif self.method.llm:
             from controlagent.agents.proposers import ChatProposer
             from controlagent.llm.factory import make_backend

@@ -16,7 +16,7 @@ from typing import Any, Callable, Sequence
 from controleval import metrics
 from controleval.methods import Row
 from controleval.metrics import HEADINGS, OVERALL, Stats
-from controleval.runner import read_manifest, read_results
+from controleval.runner import RunError, read_manifest, read_results
 from controleval.tasks import TASK_TYPES
 
 COLUMNS = list(TASK_TYPES) + [OVERALL]
@@ -174,16 +174,27 @@ def write_report(run_dirs: Sequence[str | Path], out: str | Path | None = None) 
     return out
 
 
-def compare(run_dirs: Sequence[str | Path]) -> str:
-    """Per-type ASR of several runs side by side, with each run's difference to the first."""
+def compare(run_dirs: Sequence[str | Path], paper: Sequence[str] = ()) -> str:
+    """Per-type ASR of several runs side by side, with each run's difference to the first.
+
+    ``paper`` adds the published rows of those methods (e.g. ``"ControlAgent"``, GPT-4o)
+    as reference columns, after the runs and before the differences.
+    """
     runs = [load_run(p) for p in run_dirs]
     tables = [metrics.by_type(r.rows) for r in runs]
-    head = ["type"] + [r.label for r in runs] + [f"Δ {r.path.name}" for r in runs[1:]]
+    unknown = [name for name in paper if name not in metrics.PAPER_ASR]
+    if unknown:
+        raise RunError(f"no paper row {unknown[0]!r}; known: {', '.join(metrics.PAPER_ASR)}")
+    refs = {name: dict(zip(COLUMNS, [*metrics.PAPER_ASR[name], metrics.paper_overall(metrics.PAPER_ASR[name])]))
+            for name in paper}
+    head = (["type"] + [r.label for r in runs] + [f"paper: {n}" for n in refs]
+            + [f"Δ {r.path.name}" for r in runs[1:]])
     lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     for t in COLUMNS:
         vals = [tab[t].asr if t in tab else None for tab in tables]
         if all(v is None for v in vals):
             continue
         diffs = ["-" if v is None or vals[0] is None else f"{v - vals[0]:+.1f}" for v in vals[1:]]
-        lines.append("| " + " | ".join([t, *(_cell(v) for v in vals), *diffs]) + " |")
+        ref = [_cell(r[t]) for r in refs.values()]
+        lines.append("| " + " | ".join([t, *(_cell(v) for v in vals), *ref, *diffs]) + " |")
     return "ASR (%) per task type\n\n" + "\n".join(lines) + "\n"

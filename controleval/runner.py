@@ -215,13 +215,16 @@ def describe_backend(config: RunConfig) -> dict[str, Any]:
     out: dict[str, Any] = {"backend": cfg.backend, "model": cfg.model, "adapter": cfg.adapter,
                            "base_url": cfg.base_url if cfg.backend == "openai" else None, "files": {}}
     if cfg.backend == "llamacpp":
-        from controlagent.models import resolve_model
+        from controlagent.models import chosen_adapter, load_registry, resolve_model
 
-        model = resolve_model(cfg.model)
+        registry = load_registry()
+        model = resolve_model(cfg.model, registry)
         out["model"] = model.name
         out["files"]["model"] = _file_entry(model.name, model.path)
-        if cfg.adapter is not None:
-            adapter = resolve_model(cfg.adapter)
+        name = chosen_adapter(cfg.adapter, model.name, registry)
+        out["adapter"] = None
+        if name is not None:
+            adapter = resolve_model(name, registry)
             out["adapter"] = adapter.name
             out["files"]["adapter"] = _file_entry(adapter.name, adapter.path)
     return out
@@ -236,7 +239,7 @@ def build_manifest(config: RunConfig, task_set: TaskSet, selected: Mapping[str, 
         "method": config.method,
         **dict(backend),
         "options": {"max_iter": config.max_iter, "temperature": config.temperature, "max_tokens": config.max_tokens,
-                    "compact": config.compact},
+                    "compact": config.compact, **({"perturb": config.perturb} if config.perturb else {})},
         "seed": config.seed,
         "tasks": {"source": task_set.source, "sha256": digest},
         "task_counts": {t: len(v) for t, v in selected.items()},

@@ -30,6 +30,8 @@ def teacher_command(
     types: Optional[List[str]] = typer.Option(None, "--type", help="Task types (default all)."),
     limit: Optional[int] = typer.Option(None, "--limit", help="First N tasks of each type."),
     workers: int = typer.Option(1, "--workers"),
+    perturb: float = typer.Option(0.4, "--perturb", help="Share of tasks run a second time from a deliberately "
+                                  "wrong first bandwidth (not trained on), so traces show recoveries from feedback."),
 ) -> None:
     """Run the rule-based expert on generated tasks and keep its design traces."""
     from controlagent.finetune.data import run_teacher
@@ -40,7 +42,8 @@ def teacher_command(
         _fail(ValueError(f"--seeds must be comma-separated integers, got {seeds!r}"))
         return
     try:
-        for d in run_teacher(seed_list, out, compact=compact, types=types, limit=limit, workers=workers):
+        for d in run_teacher(seed_list, out, compact=compact, types=types, limit=limit, workers=workers,
+                             perturb=perturb):
             typer.echo(str(d))
     except (ControlAgentError, ValueError) as exc:
         _fail(exc)
@@ -94,15 +97,76 @@ def export_command(
     out: Path = typer.Option(..., "--out", help="The GGUF adapter file to write."),
     register_as: Optional[str] = typer.Option(None, "--register", help="Register the adapter under this name."),
     replace: bool = typer.Option(False, "--replace", help="Replace an existing user registry entry."),
+    dtype: str = typer.Option("f16", "--dtype", help="Tensor type in the file: f16 or f32."),
 ) -> None:
-    """Write the LoRA as a GGUF adapter for llama.cpp (``--adapter`` / ``lora_path``)."""
-    from controlagent.finetune.export import export, register
+    """Write the LoRA as a GGUF adapter for llama.cpp (``--adapter`` / ``lora_path``), with provenance."""
+    from controlagent.finetune.export import export, register, write_provenance
 
     try:
-        path = export(checkpoint, out)
+        path = export(checkpoint, out, dtype)
         typer.echo(str(path))
         if register_as:
             register(register_as, path, checkpoint, replace=replace)
             typer.echo(f"registered {register_as}")
+        else:
+            write_provenance(path.stem, path, checkpoint)
     except ControlAgentError as exc:
         _fail(exc)
+
+
+@finetune_app.command("eval")
+def eval_command(
+    out: Path = typer.Option(..., "--out", help="Folder for the runs (base/, adapter/, ...) and compare.md."),
+    adapter: str = typer.Option("controlagent-smollm2-135m", "--adapter", help="Adapter: registry name or GGUF path."),
+    model: Optional[str] = typer.Option(None, "--model", help="Base model (default: the registry default)."),
+    tasks: str = typer.Option("builtin", "--tasks", help="'builtin' (the evaluation set) or a task directory."),
+    types: Optional[str] = typer.Option(None, "--types", help="Comma-separated task types (default all)."),
+    limit: Optional[int] = typer.Option(None, "--limit", help="Only the first N tasks of each type."),
+    max_iter: Optional[int] = typer.Option(None, "--max-iter", help="Iteration budget (default: the agents')."),
+    workers: int = typer.Option(1, "--workers", help="Parallel worker processes."),
+    reference: str = typer.Option("expert,pidtune", "--reference", help="Methods without an LLM to run alongside "
+                                  "(comma-separated; empty for none)."),
+    skip_base: bool = typer.Option(False, "--skip-base", help="Do not run the untuned base model."),
+    record: bool = typer.Option(False, "--record", help="Write the measured scores into the adapter's "
+                                "provenance file (NAME.provenance.json beside the GGUF)."),
+    quiet: bool = typer.Option(False, "--quiet", help="No progress bars."),
+) -> None:
+    """Base model vs adapter on the same held-out tasks and prompts; prints the per-type table.
+
+    Each run is an ordinary ``eval run`` directory under OUT, so rerunning resumes it.
+    """
+    import sys
+
+    from controleval.methods import RunConfig
+    from controleval.report import compare
+    from controleval.runner import load_task_set, run
+
+    selected = [t.strip() for t in types.split(",") if t.strip()] if types else None
+    plan: list[tuple[str, RunConfig]] = []
+    if not skip_base:
+        plan.append(("base", RunConfig("controlagent", "llamacpp", model, "none", max_iter=max_iter, compact=True)))
+    plan.append(("adapter", RunConfig("controlagent", "llamacpp", model, adapter, max_iter=max_iter, compact=True)))
+    plan += [(m, RunConfig(m)) for m in (x.strip() for x in reference.split(",")) if m]
+    try:
+        task_set = load_task_set(tasks)
+        for name, config in plan:
+            config.check()
+            if not quiet:
+                typer.echo(f"== {name}", err=True)
+            run(task_set, config, out / name, types=selected, limit=limit, workers=workers, command=sys.argv,
+                progress=None if quiet else sys.stderr)
+        text = compare([out / name for name, _ in plan], paper=("ControlAgent",))
+    except ControlAgentError as exc:
+        _fail(exc)
+        return
+    (out / "compare.md").write_text(text, encoding="utf-8")
+    typer.echo(text)
+    if record:
+        from controlagent.finetune.export import record_scores
+
+        try:
+            path = record_scores(adapter, {name: out / name for name, _ in plan}, sys.argv)
+        except (ControlAgentError, OSError) as exc:
+            _fail(exc)
+            return
+        typer.echo(f"scores recorded in {path}")

@@ -30,14 +30,23 @@ class FinetuneError(ControlAgentError):
 
 
 def run_teacher(seeds: Sequence[int], out: str | Path, *, compact: bool = True, types: Sequence[str] | None = None,
-                limit: int | None = None, n: int | None = None, workers: int = 1,
+                limit: int | None = None, n: int | None = None, workers: int = 1, perturb: float = 0.4,
                 progress: TextIO | None | bool = True) -> list[Path]:
     """Run the expert on ``generate(seed)`` tasks, one run directory per seed under `out`.
 
+    The higher-order type has no generator in the paper; its training tasks come from
+    :func:`controleval.higher_order.training_tasks` (random plants, never the curated 50).
+
     Each ``out/seed-<seed>`` is an ordinary eval run directory (``results.jsonl``,
     ``traces/*.jsonl``, manifest), so it can be resumed and reported like any run.
+    With ``perturb`` > 0 a second pass, ``out/seed-<seed>-perturbed``, runs that share of
+    the tasks again from a deliberately wrong first bandwidth (traced with ``teach: false``
+    and never a training target), so the data also holds prompts with memory and
+    feedback and the expert's recovery from them; the other tasks repeat the clean pass
+    and are deduplicated away.
     """
     from controleval.generate import TASKS_PER_TYPE, generate
+    from controleval.higher_order import training_tasks
     from controleval.methods import RunConfig
     from controleval.runner import BUILTIN_SEED, TaskSet, run
 
@@ -49,11 +58,17 @@ def run_teacher(seeds: Sequence[int], out: str | Path, *, compact: bool = True, 
     stream = sys.stderr if progress is True else (progress or None)
     dirs = []
     for seed in dict.fromkeys(seeds):
-        task_set = TaskSet(generate(seed, n or TASKS_PER_TYPE), f"generated-seed-{seed}")
-        run_dir = Path(out) / f"seed-{seed}"
-        run(task_set, RunConfig(method="expert", compact=compact), run_dir, types=types, limit=limit,
-            workers=workers, command=["controlagent", "finetune", "teacher", "--seeds", str(seed)], progress=stream)
-        dirs.append(run_dir)
+        tasks = generate(seed, n or TASKS_PER_TYPE)
+        if types is None or "higher_order" in types:
+            tasks["higher_order"] = training_tasks(seed, min(n or TASKS_PER_TYPE, limit or TASKS_PER_TYPE))
+        task_set = TaskSet(tasks, f"generated-seed-{seed}")
+        passes = [("", 0.0)] + ([("-perturbed", perturb)] if perturb else [])
+        for suffix, share in passes:
+            run_dir = Path(out) / f"seed-{seed}{suffix}"
+            config = RunConfig(method="expert", compact=compact, seed=seed, perturb=share)
+            command = ["controlagent", "finetune", "teacher", "--seeds", str(seed), "--perturb", str(perturb)]
+            run(task_set, config, run_dir, types=types, limit=limit, workers=workers, command=command, progress=stream)
+            dirs.append(run_dir)
     return dirs
 
 
@@ -113,6 +128,8 @@ def examples_from_trace(path: Path, include_failed: bool = False) -> list[Exampl
     for r in records:
         if r["kind"] != "iteration" or not isinstance(r.get("raw_answer"), str) or not r["raw_answer"]:
             continue
+        if r.get("teach") is False:
+            continue  # a teacher's deliberate bad start: its prompt-answer pair is not a target
         msgs = [{"role": m["role"], "content": m["content"]} for m in r["messages"]]
         out.append(Example(msgs, r["raw_answer"], task, int(r.get("agent") or 0), int(r.get("iteration") or 0),
                            str(path)))
@@ -155,6 +172,18 @@ def _stats(examples: Sequence[Example]) -> dict[str, Any]:
     }
 
 
+def teacher_seeds(run_dirs: Sequence[str | Path]) -> list[int]:
+    """Generator seeds of the task sets behind these runs (from their manifests)."""
+    seeds = set()
+    for d in run_dirs:
+        for manifest in [Path(d) / "manifest.json", *Path(d).glob("*/manifest.json")] if Path(d).is_dir() else []:
+            if manifest.is_file():
+                source = json.loads(manifest.read_text("utf-8")).get("tasks", {}).get("source", "")
+                if source.startswith("generated-seed-"):
+                    seeds.add(int(source.removeprefix("generated-seed-")))
+    return sorted(seeds)
+
+
 def build_dataset(run_dirs: Sequence[str | Path], out: str | Path, *, include_failed: bool = False,
                   validation: float = 0.1, seed: int = 0) -> dict[str, Any]:
     """Write a ``datasets.DatasetDict`` (train, validation) to `out` plus ``out/stats.json``."""
@@ -178,6 +207,7 @@ def build_dataset(run_dirs: Sequence[str | Path], out: str | Path, *, include_fa
     })
     dd.save_to_disk(str(out))
     stats = {
+        "teacher_seeds": teacher_seeds(run_dirs),
         "trace_files": len(files), "examples_before_dedup": len(raw), "include_failed": include_failed,
         "validation_fraction": validation, "seed": seed,
         "sources": sorted({str(Path(d).resolve()) for d in run_dirs}),

@@ -60,7 +60,7 @@ def lora_tensors(checkpoint: Path) -> tuple[dict[str, Any], dict[str, Any], dict
         if not m:
             raise FinetuneError(f"unexpected tensor {key!r} in {weights}")
         layer, module, ab = int(m.group(1)), m.group(2), m.group(3)
-        value = np.ascontiguousarray(value.astype(np.float32))
+        value = np.ascontiguousarray(value.astype(np.float32))  # permuted in float32, stored as asked
         if ab == "B" and permute and module == "self_attn.q_proj":
             value = permute_rows(value, arch["n_head"], arch["n_head"])
         elif ab == "B" and permute and module == "self_attn.k_proj":
@@ -69,9 +69,13 @@ def lora_tensors(checkpoint: Path) -> tuple[dict[str, Any], dict[str, Any], dict
     return out, config, meta
 
 
-def export(checkpoint: str | Path, out: str | Path) -> Path:
-    """Write the GGUF adapter; returns its path."""
+def export(checkpoint: str | Path, out: str | Path, dtype: str = "f16") -> Path:
+    """Write the GGUF adapter (tensors in ``f16``, the default, or ``f32``); returns its path."""
     import gguf
+    import numpy as np
+
+    if dtype not in ("f16", "f32"):
+        raise FinetuneError(f"adapter dtype must be f16 or f32, got {dtype!r}")
 
     from controlagent.models import resolve_model
 
@@ -87,7 +91,7 @@ def export(checkpoint: str | Path, out: str | Path) -> Path:
     writer.add_string("controlagent.base", meta["base"])
     writer.add_string("controlagent.base_sha256", meta["base_sha256"])
     for name in sorted(tensors):
-        writer.add_tensor(name, tensors[name])
+        writer.add_tensor(name, tensors[name].astype(np.float16 if dtype == "f16" else np.float32))
     writer.write_header_to_file()
     writer.write_kv_data_to_file()
     writer.write_tensors_to_file()
@@ -95,14 +99,55 @@ def export(checkpoint: str | Path, out: str | Path) -> Path:
     return out
 
 
+def provenance(name: str, adapter: str | Path, checkpoint: str | Path) -> dict[str, Any]:
+    """Where an exported adapter came from: file hash, base, recipe, data, training record."""
+    from controlagent.models import sha256_file
+
+    meta = json.loads((Path(checkpoint) / META).read_text("utf-8"))
+    stats = (meta.get("dataset") or {}).get("stats") or {}
+    return {"name": name, "file": Path(adapter).name, "sha256": sha256_file(Path(adapter)), "base": meta["base"],
+            "base_sha256": meta["base_sha256"], "step": meta["step"], "final_losses": meta.get("losses", [])[-10:],
+            "train_seconds": meta.get("train_seconds"), "recipe": meta["recipe"],
+            "teacher_seeds": stats.get("teacher_seeds", []), "dataset": meta["dataset"]}
+
+
+def provenance_path(adapter: str | Path) -> Path:
+    """The provenance file kept beside an adapter: ``NAME.provenance.json``."""
+    return Path(adapter).with_suffix(".provenance.json")
+
+
+def write_provenance(name: str, adapter: str | Path, checkpoint: str | Path) -> dict[str, Any]:
+    record = provenance(name, adapter, checkpoint)
+    provenance_path(adapter).write_text(json.dumps(record, indent=2) + "\n", "utf-8")
+    return record
+
+
 def register(name: str, adapter: str | Path, checkpoint: str | Path, replace: bool = False) -> dict[str, Any]:
     """Register the adapter for its base model, with a provenance file beside it."""
     from controlagent.models import add_model
 
     meta = json.loads((Path(checkpoint) / META).read_text("utf-8"))
-    entry = add_model(name, adapter, adapter_for=meta["base"], replace=replace)
-    provenance = {"name": name, "adapter": str(Path(adapter).resolve()), "sha256": entry.sha256, "base": meta["base"],
-                  "base_sha256": meta["base_sha256"], "checkpoint": str(Path(checkpoint).resolve()),
-                  "step": meta["step"], "recipe": meta["recipe"], "dataset": meta["dataset"]}
-    Path(adapter).with_suffix(".provenance.json").write_text(json.dumps(provenance, indent=2) + "\n", "utf-8")
-    return provenance
+    add_model(name, adapter, adapter_for=meta["base"], replace=replace)
+    return write_provenance(name, adapter, checkpoint)
+
+
+def record_scores(adapter: str, runs: dict[str, Path], command: list[str]) -> Path:
+    """Add the per-type ControlEval scores of ``runs`` (name -> run directory) to the adapter's provenance."""
+    from controlagent.models import resolve_model
+    from controleval import metrics
+    from controleval.report import load_run
+
+    path = provenance_path(resolve_model(adapter).path)
+    if not path.is_file():
+        raise FinetuneError(f"{path} does not exist; export the adapter with `controlagent finetune export` first")
+    record = json.loads(path.read_text("utf-8"))
+    scores = {}
+    for name, run_dir in runs.items():
+        run = load_run(run_dir)
+        scores[name] = {"tasks": run.manifest["tasks"]["source"],
+                        "asr": {t: s.asr for t, s in metrics.by_type(run.rows).items()},
+                        "mean_iterations": {t: s.mean_iterations for t, s in metrics.by_type(run.rows).items()},
+                        "rows": len(run.rows), "options": run.manifest["options"]}
+    record["controleval"] = {"command": " ".join(command), "runs": scores}
+    path.write_text(json.dumps(record, indent=2) + "\n", "utf-8")
+    return path

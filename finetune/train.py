@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import json
 import math
+import os
 import random
 import sys
 import time
@@ -44,6 +45,8 @@ class Recipe:
     seed: int = 0
     checkpoint_every: int = 100
     warmup_steps: int = 0
+    decay: str = "constant"  # or "linear": down to `final_lr_fraction` of lr at the last step
+    final_lr_fraction: float = 0.1
     split: str = "train"
     limit: int = 0  # first N training examples only (0: all)
 
@@ -118,10 +121,31 @@ def _encode_dataset(recipe: Recipe, renderer: Any) -> list[dict[str, list[int]]]
     return encoded
 
 
-def _batches(n: int, batch_size: int, seed: int, epoch: int) -> list[list[int]]:
-    order = list(range(n))
-    random.Random(seed * 1_000_003 + epoch).shuffle(order)
-    return [order[i: i + batch_size] for i in range(0, n, batch_size)]
+def _batches(lengths: list[int], batch_size: int, seed: int, epoch: int, group: int = 16) -> list[list[int]]:
+    """Seeded batches of similar lengths: shuffle, sort windows of ``group`` batches, shuffle batches.
+
+    Padding to the longest item of a batch is wasted compute; grouping by length cuts it.
+    """
+    rng = random.Random(seed * 1_000_003 + epoch)
+    order = list(range(len(lengths)))
+    rng.shuffle(order)
+    window = batch_size * group
+    order = [i for w in range(0, len(order), window) for i in sorted(order[w: w + window], key=lengths.__getitem__)]
+    batches = [order[i: i + batch_size] for i in range(0, len(order), batch_size)]
+    rng.shuffle(batches)
+    return batches
+
+
+def lr_factor(recipe: Recipe, step: int, total: int) -> float:
+    """Multiplier of the recipe's lr at ``step`` (0-based) of ``total``: linear warm-up, then
+    constant, or linear decay reaching ``final_lr_fraction`` at step ``total``."""
+    if recipe.decay not in ("constant", "linear"):
+        raise FinetuneError(f"recipe decay must be 'constant' or 'linear', got {recipe.decay!r}")
+    warm = min(1.0, (step + 1) / recipe.warmup_steps) if recipe.warmup_steps else 1.0
+    if recipe.decay == "linear" and total > recipe.warmup_steps:
+        done = min(max(0.0, (step - recipe.warmup_steps) / (total - recipe.warmup_steps)), 1.0)
+        return warm * (1.0 - (1.0 - recipe.final_lr_fraction) * done)
+    return warm
 
 
 def _collate(items: list[dict[str, list[int]]], pad: int) -> dict[str, Any]:
@@ -139,14 +163,15 @@ def _collate(items: list[dict[str, list[int]]], pad: int) -> dict[str, Any]:
     return {"input_ids": ids, "labels": labels, "attention_mask": mask}
 
 
-def _meta(recipe: Recipe, resolved: Any, model: Any, step: int, losses: list[float]) -> dict[str, Any]:
+def _meta(recipe: Recipe, resolved: Any, model: Any, step: int, losses: list[float],
+          seconds: float | None = None) -> dict[str, Any]:
     from controlagent.models import sha256_file
 
     cfg = model.config
     stats = Path(recipe.dataset) / "stats.json"
     return {
         "base": resolved.name, "base_sha256": sha256_file(Path(resolved.path)), "step": step,
-        "recipe": asdict(recipe), "losses": losses[-50:],
+        "recipe": asdict(recipe), "losses": losses[-50:], "train_seconds": seconds,
         "dataset": {"path": recipe.dataset,
                     "stats": json.loads(stats.read_text("utf-8")) if stats.is_file() else None},
         "architecture": {"n_head": cfg.num_attention_heads, "n_head_kv": cfg.num_key_value_heads,
@@ -180,8 +205,16 @@ def train(recipe: Recipe, *, resume: bool = False, progress: TextIO | None | boo
     progress = sys.stderr if progress is True else (progress or None)
     torch.manual_seed(recipe.seed)
     random.seed(recipe.seed)
-    torch.set_num_threads(_threads())
-    device = "cuda" if torch.cuda.is_available() else "cpu"
+    world = int(os.environ.get("WORLD_SIZE", "1"))  # set by `accelerate launch` / torchrun
+    acc = None
+    if world > 1:
+        from accelerate import Accelerator
+
+        acc = Accelerator(cpu=not torch.cuda.is_available())
+    rank, main = (acc.process_index, acc.is_main_process) if acc else (0, True)
+    progress = progress if main else None
+    torch.set_num_threads(max(1, _threads() // world))
+    device = acc.device if acc else ("cuda" if torch.cuda.is_available() else "cpu")
     out = Path(recipe.out)
     out.mkdir(parents=True, exist_ok=True)
 
@@ -190,6 +223,7 @@ def train(recipe: Recipe, *, resume: bool = False, progress: TextIO | None | boo
     pad = renderer.eos_id
     renderer.close()
 
+    lr_factor(recipe, 0, 1)  # a bad schedule fails before the model loads
     model, resolved = load_base(recipe.base)
     config = LoraConfig(r=recipe.r, lora_alpha=recipe.alpha, lora_dropout=recipe.dropout,
                         target_modules=list(recipe.target_modules), bias="none", task_type="CAUSAL_LM")
@@ -197,7 +231,8 @@ def train(recipe: Recipe, *, resume: bool = False, progress: TextIO | None | boo
     params = [p for p in model.parameters() if p.requires_grad]
     optimizer = torch.optim.AdamW(params, lr=recipe.lr, weight_decay=recipe.weight_decay)
 
-    per_epoch = math.ceil(len(data) / recipe.batch_size)
+    lengths = [len(d["input_ids"]) for d in data]
+    per_epoch = math.ceil(len(data) / (recipe.batch_size * world))
     total = recipe.max_steps or max(1, math.ceil(per_epoch * recipe.epochs))
     step = 0
     if resume:
@@ -209,18 +244,31 @@ def train(recipe: Recipe, *, resume: bool = False, progress: TextIO | None | boo
             step = int(state["step"])
             if progress:
                 print(f"resumed from {ck} at step {step}", file=progress, flush=True)
-    schedule = torch.optim.lr_scheduler.LambdaLR(
-        optimizer, lambda s: min(1.0, (s + 1) / recipe.warmup_steps) if recipe.warmup_steps else 1.0)
+    resumed = step  # a fresh scheduler counts from 0; the schedule continues where the run stopped
+    schedule = torch.optim.lr_scheduler.LambdaLR(optimizer, lambda s: lr_factor(recipe, s + resumed, total))
+    bare = model
+    if acc:
+        model, optimizer = acc.prepare(model, optimizer)
+
+    def save(where: Path) -> None:
+        if acc:
+            acc.wait_for_everyone()
+        if main:
+            _save(bare, optimizer, where, _meta(recipe, resolved, bare, step, losses, time.perf_counter() - start))
 
     model.train()
     losses: list[float] = []
     start, first = time.perf_counter(), step
     while step < total:
         epoch, offset = divmod(step, per_epoch)
-        batch_ids = _batches(len(data), recipe.batch_size, recipe.seed, epoch)[offset]
+        batches = _batches(lengths, recipe.batch_size, recipe.seed, epoch)
+        batch_ids = batches[(offset * world + rank) % len(batches)]  # each process its own batch
         batch = {k: v.to(device) for k, v in _collate([data[i] for i in batch_ids], pad).items()}
         loss = model(**batch).loss
-        loss.backward()
+        if acc:
+            acc.backward(loss)
+        else:
+            loss.backward()
         optimizer.step()
         schedule.step()
         optimizer.zero_grad(set_to_none=True)
@@ -231,7 +279,7 @@ def train(recipe: Recipe, *, resume: bool = False, progress: TextIO | None | boo
             print(f"step {step}/{total} loss {losses[-1]:.4f} lr {schedule.get_last_lr()[0]:.2e} "
                   f"eta {rate * (total - step):.0f}s", file=progress, flush=True)
         if recipe.checkpoint_every and step % recipe.checkpoint_every == 0 and step < total:
-            _save(model, optimizer, out / f"checkpoint-{step}", _meta(recipe, resolved, model, step, losses))
+            save(out / f"checkpoint-{step}")
     final = out / "final"
-    _save(model, optimizer, final, _meta(recipe, resolved, model, step, losses))
+    save(final)
     return final

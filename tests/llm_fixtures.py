@@ -91,11 +91,11 @@ def isolated_home(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> Path:
 
 @pytest.fixture(scope="session")
 def local_backend(llm_dirs: Path) -> Any:
-    """The embedded model, loaded in-process once for the session."""
+    """The bare embedded model (no adapter), loaded in-process once for the session."""
     needs_llama_cpp()
     from controlagent.llm.llamacpp import LlamaCppBackend
 
-    return LlamaCppBackend(SMOLLM2, n_ctx=2048)
+    return LlamaCppBackend(SMOLLM2, n_ctx=2048, adapter="none")
 
 
 @dataclass

@@ -42,9 +42,23 @@ def test_design_with_the_real_embedded_model(tmp_path):
     assert set(payload) >= {"success", "agent", "iterations", "parameters", "controller", "metrics", "trace"}
     records = check_outputs_agree(out, payload)
     first = next(r for r in records if r["kind"] == "iteration")
-    assert first["backend"] == "llamacpp" and first["model"] == "smollm2-135m-instruct"
+    assert first["backend"] == "llamacpp" and first["model"] == "smollm2-135m-instruct+controlagent-smollm2-135m"
+    assert first["adapter"] == "controlagent-smollm2-135m"
     assert first["messages"][0]["role"] == "system" and first["raw_answer"]
+    assert "Python options:" in first["messages"][1]["content"]  # local models get the compact prompt
     assert first["tokens"]["prompt"] > 100
+    assert payload["success"], payload["reason"]  # the shipped agent solves the demo plant
+
+
+@pytest.mark.llm
+def test_design_with_the_bare_base_model(tmp_path):
+    out = tmp_path / "bare"
+    res = runner.invoke(app, ["design", *DEMO, "--max-iter", "1", "--adapter", "none", "--full", "--out", str(out),
+                              "--json"])
+    assert res.exit_code in (0, 1), res.output
+    first = next(r for r in read_trace(out / "trace.jsonl") if r["kind"] == "iteration")
+    assert first["model"] == "smollm2-135m-instruct" and first["adapter"] is None
+    assert "Python's candidate designs" in first["messages"][1]["content"]
 
 
 def test_design_with_the_expert_solves_the_demo_plant(tmp_path):

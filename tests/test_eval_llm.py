@@ -28,12 +28,14 @@ def test_controlagent_with_the_embedded_model_runs_and_reports(llm_dirs, tmp_pat
     rows = [json.loads(line) for line in (out / "results.jsonl").read_text().splitlines()]
     assert sorted(r["type"] for r in rows) == sorted(TYPES.split(","))
     assert all(1 <= r["iterations"] <= 2 and r["tokens"]["prompt"] > 100 for r in rows)
+    assert all(r["success"] for r in rows), [r["reason"] for r in rows]  # the shipped agent solves both
     manifest = json.loads((out / "manifest.json").read_text())
     assert manifest["backend"] == "llamacpp" and manifest["model"] == "smollm2-135m-instruct"
+    assert manifest["adapter"] == "controlagent-smollm2-135m" and manifest["options"]["compact"]
     assert len(manifest["files"]["model"]["sha256"]) == 64
     res = runner.invoke(eval_app, ["report", str(out)])
     assert res.exit_code == 0, res.output
     text = (out / "report.md").read_text()
-    assert "| run: controlagent (smollm2-135m-instruct) |" in text and "paper: ControlAgent" in text
+    assert "| run: controlagent (smollm2-135m-instruct+controlagent-smollm2-135m) |" in text and "paper: ControlAgent" in text
     assert (out / "report_run_errors.png").stat().st_size > 10_000
     assert (out / "report_run_budget.png").stat().st_size > 10_000

@@ -44,7 +44,7 @@ def test_teacher_traces_become_a_dataset(tmp_path: Path) -> None:
     pytest.importorskip("datasets")
     from controlagent.finetune.data import build_dataset
 
-    (run_dir,) = run_teacher([1234], tmp_path / "teacher", limit=2, progress=False)
+    (run_dir,) = run_teacher([1234], tmp_path / "teacher", limit=2, perturb=0, progress=False)
     assert (run_dir / "results.jsonl").is_file() and list((run_dir / "traces").glob("*.jsonl"))
     first = json.loads(next((run_dir / "traces").glob("*.jsonl")).read_text().splitlines()[1])
     assert first["messages"][0]["content"].startswith("Tune") or len(first["messages"][0]["content"]) < 2000
@@ -64,11 +64,11 @@ def test_training_prompt_is_the_inference_prompt(tmp_path: Path) -> None:
     from controlagent.finetune.prompt import PromptRenderer
     from controlagent.llm.llamacpp import LlamaCppBackend
 
-    (run_dir,) = run_teacher([1235], tmp_path, limit=1, progress=False)
+    (run_dir,) = run_teacher([1235], tmp_path, limit=1, perturb=0, progress=False)
     chats = [json.loads(line)["messages"] for f in sorted((run_dir / "traces").glob("*.jsonl"))
              for line in f.read_text().splitlines() if json.loads(line)["kind"] == "iteration"]
     renderer = PromptRenderer(SMOLLM2)
-    backend = LlamaCppBackend(SMOLLM2, n_ctx=2048)
+    backend = LlamaCppBackend(SMOLLM2, n_ctx=2048, adapter="none")
     for chat in chats[:4]:
         prompt = renderer.render(chat)
         assert prompt == backend.render_prompt(chat)
@@ -109,7 +109,7 @@ def test_lora_round_trip_moves_the_answer_toward_the_target(isolated_home: Path)
     from controlagent.llm.llamacpp import LlamaCppBackend
 
     tmp = isolated_home
-    (run_dir,) = run_teacher([1236], tmp / "teacher", types=["first_order_stable_fast"], limit=1, progress=False)
+    (run_dir,) = run_teacher([1236], tmp / "teacher", types=["first_order_stable_fast"], limit=1, perturb=0, progress=False)
     build_dataset([run_dir], tmp / "data", validation=0.0)
     recipe = Recipe(base=SMOLLM2, dataset=str(tmp / "data"), out=str(tmp / "run"), r=4, alpha=8.0, dropout=0.0,
                     target_modules=["q_proj", "k_proj", "v_proj", "o_proj"], lr=3e-3, batch_size=1, max_steps=24,
@@ -127,8 +127,32 @@ def test_lora_round_trip_moves_the_answer_toward_the_target(isolated_home: Path)
     row = datasets.load_from_disk(str(tmp / "data"))["train"][0]
     prompt, target = row["messages"][:-1], row["messages"][-1]["content"]
     n = len(target) // 6 + 40
-    base = LlamaCppBackend(SMOLLM2, n_ctx=2048).chat(prompt, temperature=0.0, max_tokens=n).text
+    base = LlamaCppBackend(SMOLLM2, n_ctx=2048, adapter="none").chat(prompt, temperature=0.0, max_tokens=n).text
     tuned = LlamaCppBackend(SMOLLM2, n_ctx=2048, adapter="trained-lora").chat(prompt, temperature=0.0,
                                                                                max_tokens=n).text
     assert _overlap(tuned, target) > 0.5, (tuned, target)
     assert _overlap(base, target) < 0.1, (base, target)
+
+
+@pytest.mark.llm
+def test_finetune_eval_compares_base_and_adapter_on_the_same_tasks(tmp_path: Path) -> None:
+    needs_llama_cpp()
+    from typer.testing import CliRunner
+
+    from controlagent.cli import app
+
+    out = tmp_path / "cmp"
+    args = ["finetune", "eval", "--out", str(out), "--types", "first_order_stable_fast,second_order_unstable",
+            "--limit", "1", "--max-iter", "2", "--reference", "expert", "--quiet"]
+    res = CliRunner().invoke(app, args)
+    assert res.exit_code == 0, res.output
+    manifests = {n: json.loads((out / n / "manifest.json").read_text()) for n in ("base", "adapter", "expert")}
+    assert manifests["base"]["adapter"] is None
+    assert manifests["adapter"]["adapter"] == "controlagent-smollm2-135m"
+    assert manifests["base"]["options"] == manifests["adapter"]["options"]  # identical prompts and budget
+    keys = [sorted((json.loads(x)["type"], json.loads(x)["id"]) for x in (out / n / "results.jsonl").read_text().splitlines())
+            for n in manifests]
+    assert keys[0] == keys[1] == keys[2] and len(keys[0]) == 2
+    table = (out / "compare.md").read_text()
+    assert "| first_order_stable_fast |" in table and "paper: ControlAgent" in table and "| overall |" in table
+    assert res.stdout.strip().endswith(table.strip().splitlines()[-1])

@@ -141,5 +141,5 @@ def test_help_and_listing_do_not_import_llama_cpp(isolated_home: Path) -> None:
 @pytest.mark.llm
 def test_default_backend_is_the_embedded_model(local_backend: ChatBackend) -> None:
     backend = make_backend(n_ctx=2048)
-    assert backend.model_id == "smollm2-135m-instruct"
+    assert backend.model_id == "smollm2-135m-instruct+controlagent-smollm2-135m"  # the shipped agent
     assert backend.chat([{"role": "user", "content": "Hi"}], max_tokens=4).completion_tokens > 0

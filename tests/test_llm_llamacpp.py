@@ -110,7 +110,7 @@ def test_bounded_grammar_ends_the_answer_within_its_bound(local_backend: LlamaCp
 
 @pytest.mark.llm
 def test_backends_share_the_loaded_model(local_backend: LlamaCppBackend) -> None:
-    again = LlamaCppBackend(SMOLLM2, n_ctx=2048)
+    again = LlamaCppBackend(SMOLLM2, n_ctx=2048, adapter="none")
     assert again._loaded() is local_backend._loaded()
     assert again.model_id == SMOLLM2
 

@@ -5,6 +5,7 @@
 from __future__ import annotations
 
 import importlib.util
+import json
 import os
 from pathlib import Path
 
@@ -236,3 +237,36 @@ def test_gemma_chats_with_the_system_message_in_its_prompt(isolated_home: Path) 
     result = backend.chat(messages, schema=schema, temperature=0.0, max_tokens=40)
     assert result.ok, result
     backend.close()
+
+
+SHIPPED_AGENT = "controlagent-smollm2-135m"
+
+
+def test_shipped_agent_is_the_default_adapter_of_the_embedded_model(isolated_home: Path) -> None:
+    registry = load_registry()
+    assert registry.default_adapter == SHIPPED_AGENT
+    entry = registry.get(SHIPPED_AGENT)
+    assert (entry.kind, entry.base) == ("adapter", SMOLLM2)
+    assert models.chosen_adapter(None, SMOLLM2, registry) == SHIPPED_AGENT
+    assert models.chosen_adapter("none", SMOLLM2, registry) is None
+    assert models.chosen_adapter("NONE", SMOLLM2, registry) is None
+    assert models.chosen_adapter(None, GEMMA, registry) is None  # not its base
+    assert models.chosen_adapter("other.gguf", SMOLLM2, registry) == "other.gguf"
+    resolved = resolve_model(SHIPPED_AGENT)
+    assert resolved.path.is_file() and resolved.path.stat().st_size == entry.size
+    provenance = json.loads(resolved.path.with_suffix(".provenance.json").read_text())
+    assert provenance["sha256"] == entry.sha256 and provenance["base"] == SMOLLM2
+    assert all(s >= 1000 for s in provenance["teacher_seeds"])  # never the evaluation seed 0
+
+
+def test_user_registry_can_turn_the_default_adapter_off_or_must_name_an_adapter(isolated_home: Path) -> None:
+    user_file = isolated_home / "home" / "models.toml"
+    user_file.parent.mkdir(parents=True)
+    user_file.write_text('default_adapter = ""\n')
+    assert load_registry().default_adapter is None
+    user_file.write_text(f'default_adapter = "{SMOLLM2}"\n')
+    with pytest.raises(ModelError, match="is not an adapter"):
+        load_registry()
+    user_file.write_text("default_adapter = 3\n")
+    with pytest.raises(ModelError, match="must be an adapter name"):
+        load_registry()

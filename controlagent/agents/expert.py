@@ -35,7 +35,7 @@ from controlagent.memory import Attempt
 from controlagent.plant import Plant
 from controlagent.requirements import Requirements
 
-__all__ = ["Attempt", "Proposal", "propose"]
+__all__ = ["Attempt", "Candidate", "Proposal", "candidates", "propose"]
 OMEGA_MAX = 1e4
 BETA_B_MAX = 100.0
 BETA_L_MAX = 100.0
@@ -376,24 +376,35 @@ def _ts_unstable_pi(pm_goal: float) -> float:
     return 8.0 + 12.0 * max(pm_goal - 45.0, 0.0) / 45.0
 
 
-def _first_omega(f: _Facts, rng: _Range) -> tuple[float, str]:
-    """Initial crossover from the settling-time goal, with the rule that picked it."""
+def _first_omegas(f: _Facts, rng: _Range) -> list[tuple[float, str]]:
+    """Initial crossovers from the settling-time goal, each with its rule; the first is the pick.
+
+    The alternatives after the pick are the other rules of thumb an engineer would weigh.
+    """
     ts = f.ts_goal
+    rules: list[tuple[float, str]] = []
     if f.agent == 1 and f.plant.order == 1:
-        return LN50 / ts, "Ts ~ 3.9/omega_L"
+        rules.append((LN50 / ts, "Ts ~ 3.9/omega_L"))
     if f.agent == 5 and f.plant.order == 1 and f.plant.delay:
-        return LN50 / max(ts - f.plant.delay, 0.5 * ts), "Ts ~ 3.9/omega_L + tau"
+        rules.append((LN50 / max(ts - f.plant.delay, 0.5 * ts), "Ts ~ 3.9/omega_L + tau"))
     if f.w_unstable > 0:
         c = TS_UNSTABLE_LEAD if f.lead else _ts_unstable_pi(rng.pm_goal)
-        w = max(c / ts, rng.easy_lo)
-        return w, f"Ts ~ {c:.0f}/omega_L for a loop around an unstable pole"
+        rules.append((max(c / ts, rng.easy_lo), f"Ts ~ {c:.0f}/omega_L for a loop around an unstable pole"))
     w_int = TS_INTEGRAL / ts
-    if shape_at(f, w_int, rng.pm_goal).effort == 0 and not any(a < w_int < b for a, b in f.zones):
-        return w_int, "Ts ~ 3.7/omega_L with integral action on a much faster plant"
+    integral = (w_int, "Ts ~ 3.7/omega_L with integral action on a much faster plant")
     above = [b for a, b in f.zones if a < w_int]
-    if above:
-        return max(TS_LEAD_RESONANT / ts, max(above)), "crossing above the resonance, Ts ~ 15/omega_L"
-    return TS_LEAD / ts, "Ts ~ 8/omega_L with lead"
+    resonance = [(max(TS_LEAD_RESONANT / ts, max(above)), "crossing above the resonance, Ts ~ 15/omega_L")] if above else []
+    lead = (TS_LEAD / ts, "Ts ~ 8/omega_L with lead")
+    if shape_at(f, w_int, rng.pm_goal).effort == 0 and not any(a < w_int < b for a, b in f.zones):
+        rules += [integral, *resonance, lead]
+    else:
+        rules += [*resonance, lead, integral]
+    return rules
+
+
+def _first_omega(f: _Facts, rng: _Range) -> tuple[float, str]:
+    """Initial crossover from the settling-time goal, with the rule that picked it."""
+    return _first_omegas(f, rng)[0]
 
 
 def _secant(p: _Point, q: _Point | None, target: float) -> float:
@@ -411,11 +422,35 @@ def _nearest(ref: _Point, pts: list[_Point]) -> _Point | None:
     return min(others, key=lambda p: abs(math.log(p.w / ref.w))) if others else None
 
 
-def _next_omega(f: _Facts, pts: list[_Point]) -> tuple[float, str]:
-    """The next crossover from the readings so far, with the rule that chose it."""
+def _move_up(f: _Facts, pts: list[_Point]) -> tuple[float, str]:
+    ref = max((p for p in pts if p.direction > 0), key=lambda p: p.w)
+    if ref.ts is None:
+        return ref.w * 2.0, "doubling it to get the loop gain above the unstable pole"
+    w = _secant(ref, _nearest(ref, pts), f.ts_goal)
+    return min(max(w, ref.w * 1.15), ref.w * 8.0), "scaling by the measured Ts ratio"
+
+
+def _move_down(f: _Facts, pts: list[_Point]) -> tuple[float, str]:
+    ref = min((p for p in pts if p.direction < 0), key=lambda p: p.w)
+    if ref.ts is None:
+        return ref.w * 0.5, "halving it to get back to a stable loop"
+    if ref.ts >= f.ts_lo:
+        return ref.w / 1.4, "backing off to buy gain margin"
+    w = _secant(ref, _nearest(ref, pts), f.ts_goal)
+    return max(min(w, ref.w / 1.15), ref.w / 8.0), "scaling by the measured Ts ratio"
+
+
+def _next_omegas(f: _Facts, pts: list[_Point]) -> list[tuple[float, str]]:
+    """Next crossovers from the readings so far, each with its rule; the first is the pick.
+
+    The pick interpolates once slow and fast readings bracket the window, keeps the
+    bandwidth when only a margin failed, and otherwise moves the way the last reading
+    asks. The alternatives are the other moves the readings allow.
+    """
     up = [p for p in pts if p.direction > 0]
     down = [p for p in pts if p.direction < 0]
     last = pts[-1]
+    moves: list[tuple[float, str]] = []
     if up and down:
         b = min(down, key=lambda p: p.w)
         below = [p for p in up if p.w < b.w]
@@ -424,23 +459,24 @@ def _next_omega(f: _Facts, pts: list[_Point]) -> tuple[float, str]:
             r = b.w / a.w
             if a.ts and b.ts:
                 w = min(max(_secant(a, b, f.ts_goal), a.w * r ** 0.2), a.w * r ** 0.8)
-                return w, "interpolating between the slow and the fast designs"
-            return math.sqrt(a.w * b.w), "splitting the bracket in log terms"
+                moves.append((w, "interpolating between the slow and the fast designs"))
+            else:
+                moves.append((math.sqrt(a.w * b.w), "splitting the bracket in log terms"))
+    keep = (last.w, "same bandwidth")
+    ups = [_move_up(f, pts)] if up else []
+    downs = [_move_down(f, pts)] if down else []
     if last.direction == 0:
-        return last.w, "same bandwidth"
-    if last.direction > 0:
-        ref = max(up, key=lambda p: p.w)
-        if ref.ts is None:
-            return ref.w * 2.0, "doubling it to get the loop gain above the unstable pole"
-        w = _secant(ref, _nearest(ref, pts), f.ts_goal)
-        return min(max(w, ref.w * 1.15), ref.w * 8.0), "scaling by the measured Ts ratio"
-    ref = min(down, key=lambda p: p.w)
-    if ref.ts is None:
-        return ref.w * 0.5, "halving it to get back to a stable loop"
-    if ref.ts >= f.ts_lo:
-        return ref.w / 1.4, "backing off to buy gain margin"
-    w = _secant(ref, _nearest(ref, pts), f.ts_goal)
-    return max(min(w, ref.w / 1.15), ref.w / 8.0), "scaling by the measured Ts ratio"
+        moves += [keep, *ups, *downs]
+    elif last.direction > 0:
+        moves += [*ups, keep, *downs]
+    else:
+        moves += [*downs, keep, *ups]
+    return moves
+
+
+def _next_omega(f: _Facts, pts: list[_Point]) -> tuple[float, str]:
+    """The next crossover from the readings so far, with the rule that chose it."""
+    return _next_omegas(f, pts)[0]
 
 
 def _avoid_zones(f: _Facts, w: float, pts: list[_Point]) -> float:
@@ -548,20 +584,70 @@ def _clamp(w: float, rng: _Range) -> float:
     return min(max(w, rng.lo), rng.hi, OMEGA_MAX)
 
 
-def _first(f: _Facts) -> Proposal:
-    rng = feasible_range(f, f.req.phase_margin_min + PM_PAD)
-    w0, rule = _first_omega(f, rng)
-    w = _off_axis(f.plant, _avoid_zones(f, _clamp(w0, rng), []))
-    shape = shape_at(f, w, rng.pm_goal)
-    why = f"Aiming at Ts {_g(f.ts_goal)} s in [{_g(f.ts_lo)}, {_g(f.ts_hi)}] s with {rule} gives omega_L = {_g(w)} rad/s"
+@dataclass(frozen=True)
+class Candidate:
+    """One design the expert would consider now: the crossover's rule and the sized knobs."""
+
+    rule: str
+    parameter: list[float]
+    pm_aim: float
+
+
+@dataclass(frozen=True)
+class _Option:
+    w0: float  # the rule's crossover before clamping
+    w: float
+    shape: _Shape
+    rule: str
+
+
+def _options(f: _Facts, history: Sequence[Any]) -> tuple[list[_Option], list[_Point], _Range, float]:
+    """Every rule's design for this iteration (the expert's pick first), and what they rest on."""
+    pts = [p for p in (_read(f, a) for a in history) if p is not None]
+    pad = _pm_pad(f, history) if pts else PM_PAD
+    rng = feasible_range(f, f.req.phase_margin_min + pad)
+    rules = _next_omegas(f, pts) if pts else _first_omegas(f, rng)
+    tried = [list(getattr(a, "parameter", []) or []) for a in history]
+    out = []
+    for w0, rule in rules:
+        w = _off_axis(f.plant, _avoid_zones(f, _clamp(w0, rng), pts))
+        shape = shape_at(f, w, rng.pm_goal)
+        if pts and _knobs(shape, w) in tried:
+            w, shape = _fresh(f, w, rng, tried, pts[-1].direction)
+            rule = "a bandwidth not tried yet"
+        out.append(_Option(w0, w, shape, rule))
+    return out, pts, rng, pad
+
+
+def candidates(agent: int, plant: Plant, req: Requirements, history: Sequence[Any]) -> tuple[list[Candidate], int]:
+    """The designs each applicable rule gives now, by rising omega_L, and the index of the pick.
+
+    The same rules and sizing as :func:`propose`, so the pick is exactly its answer; the
+    others are the alternatives (another rule of thumb, another move) an engineer weighs.
+    Identical designs are listed once.
+    """
+    if agent not in (1, 2, 3, 4, 5, 6):
+        raise ValueError(f"agent must be 1-6, got {agent!r}")
+    options, _, _, _ = _options(_facts(agent, plant, req), history)
+    unique: dict[tuple[float, ...], Candidate] = {}
+    for o in options:
+        knobs = _knobs(o.shape, o.w)
+        unique.setdefault(tuple(knobs), Candidate(o.rule, knobs, o.shape.pm_expected))
+    ordered = sorted(unique.values(), key=lambda c: c.parameter)
+    pick = tuple(_knobs(options[0].shape, options[0].w))
+    return ordered, [tuple(c.parameter) for c in ordered].index(pick)
+
+
+def _first_text(f: _Facts, o: _Option, rng: _Range) -> str:
+    w, w0, shape = o.w, o.w0, o.shape
+    why = f"Aiming at Ts {_g(f.ts_goal)} s in [{_g(f.ts_lo)}, {_g(f.ts_hi)}] s with {o.rule} gives omega_L = {_g(w)} rad/s"
     if f.plant.delay:
         why += f" (below pi/(4 tau) = {_g(math.pi / 4 / f.plant.delay)})"
     if f.w_unstable > 0 and w > w0 * 1.01:
         why += f", raised to where the phase exists, well above the unstable pole at {_g(f.w_unstable)}"
     elif f.zones and abs(w - w0) > 0.01 * w0:
         why += ", moved off the lightly damped resonance"
-    text = f"{why}; {_shape_text(f, shape, w)}.{_reach_text(f, rng, shape)}"
-    return Proposal(_clip_text(text), _knobs(shape, w))
+    return _clip_text(f"{why}; {_shape_text(f, shape, w)}.{_reach_text(f, rng, shape)}")
 
 
 def _fresh(f: _Facts, w: float, rng: _Range, tried: list[list[float]], direction: int) -> tuple[float, _Shape]:
@@ -598,27 +684,20 @@ def propose(agent: int, plant: Plant, req: Requirements, history: Sequence[Any])
     if agent not in (1, 2, 3, 4, 5, 6):
         raise ValueError(f"agent must be 1-6, got {agent!r}")
     f = _facts(agent, plant, req)
-    pts = [p for p in (_read(f, a) for a in history) if p is not None]
+    options, pts, rng, pad = _options(f, history)
+    o = options[0]
+    knobs = _knobs(o.shape, o.w)
     if not pts:
-        first = _first(f)
-        if not history:
-            return first
-        return Proposal(_clip_text(f"{_observe(f, history[-1])}, so I start from the rules again. {first.design}"),
-                        first.parameter)
-    pad = _pm_pad(f, history)
-    rng = feasible_range(f, f.req.phase_margin_min + pad)
-    w, rule = _next_omega(f, pts)
-    w = _off_axis(f.plant, _avoid_zones(f, _clamp(w, rng), pts))
-    shape = shape_at(f, w, rng.pm_goal)
-    tried = [list(getattr(a, "parameter", []) or []) for a in history]
-    if _knobs(shape, w) in tried:
-        w, shape = _fresh(f, w, rng, tried, pts[-1].direction)
-        rule = "a bandwidth not tried yet"
-    last_w = pts[-1].w
+        text = _first_text(f, o, rng)
+        if history:
+            text = _clip_text(f"{_observe(f, history[-1])}, so I start from the rules again. {text}")
+        return Proposal(text, knobs)
+    w, last_w = o.w, pts[-1].w
     if abs(w - last_w) <= 1e-3 * last_w:
         move = f"keep omega_L at {_g(w)} rad/s"
     else:
-        move = f"{'raise' if w > last_w else 'lower'} omega_L from {_g(last_w)} to {_g(w)} rad/s ({rule})"
+        move = f"{'raise' if w > last_w else 'lower'} omega_L from {_g(last_w)} to {_g(w)} rad/s ({o.rule})"
     extra = f" and aim PM {pad:.0f} deg above the minimum" if pad > PM_PAD else ""
-    text = f"{_observe(f, history[-1])}, so I {move}{extra}; {_shape_text(f, shape, w)}.{_reach_text(f, rng, shape)}"
-    return Proposal(_clip_text(text), _knobs(shape, w))
+    text = (f"{_observe(f, history[-1])}, so I {move}{extra}; {_shape_text(f, o.shape, w)}."
+            f"{_reach_text(f, rng, o.shape)}")
+    return Proposal(_clip_text(text), knobs)

@@ -16,6 +16,7 @@ from typing import Any, Callable, Protocol, Sequence
 
 from controlagent.agents import templates
 from controlagent.agents.specs import AGENTS, AgentSpec
+from controlagent.agents.table import design_table, render_table
 from controlagent.analysis import evaluate
 from controlagent.errors import ControlAgentError
 from controlagent.loopshape import Controller, loop_shaping
@@ -27,7 +28,7 @@ from controlagent.trace import TraceWriter
 
 @dataclass(frozen=True)
 class LoopOptions:
-    """Budget, sampling and the paper's ablation switches."""
+    """Budget, sampling, the paper's ablation switches and the design table (``table``)."""
 
     max_iter: int | None = None
     iterate: bool = True
@@ -35,6 +36,7 @@ class LoopOptions:
     python_agent: bool = True
     feedback: bool = True
     compact: bool = False
+    table: bool = True
     temperature: float | None = None
     seed: int | None = None
     max_tokens: int | None = None
@@ -60,6 +62,7 @@ class Answer:
     prompt_tokens: int = 0
     completion_tokens: int = 0
     seconds: float = 0.0
+    teach: bool = True  # False: not an answer to learn from (a teacher's deliberate bad start)
 
 
 class Proposer(Protocol):
@@ -110,19 +113,28 @@ def build_messages(spec: AgentSpec, plant: Plant, req: Requirements, memory: Des
         system = templates.load(("compact/" if options.compact else "") + spec.instruction)
     else:
         system = "You are a control engineer tuning a feedback controller."
-    lines = memory.render()
-    mem = templates.load("memory_header.txt") + "\n" + "\n".join(lines) if lines else templates.load("memory_empty.txt")
+    c = "compact/" if options.compact else ""
+    lines = memory.render(options.compact)
+    mem = templates.load(c + "memory_header.txt") + "\n" + "\n".join(lines) if lines else templates.load(c + "memory_empty.txt")
     fb = ""
     last = memory.attempts[-1] if memory.attempts else None
     if options.feedback and last is not None and not last.success:
-        sentences = last.error if last.performance is None else last.assessment.feedback()
-        fb = templates.load("feedback_header.txt") + "\n" + sentences + "\n"
+        if last.performance is None:
+            sentences = last.error or ""
+        else:
+            sentences = last.assessment.brief() if options.compact else last.assessment.feedback()
+        fb = templates.load(c + "feedback_header.txt") + (" " if options.compact else "\n") + sentences + "\n"
     if options.python_agent:
-        fmt = templates.render("response_format.txt", names=", ".join(f"<{n}>" for n in spec.knob_names))
+        fmt = templates.render(c + "response_format.txt", names=", ".join(f"<{n}>" for n in spec.knob_names))
     else:
         fmt = templates.load("response_format_coefficients.txt")
-    user = templates.render("design_user.txt", plant=str(plant), requirements=req.describe(), memory=mem,
-                            feedback=fb, format=fmt)
+    table = ""
+    if options.table and options.python_agent:
+        rows, _ = design_table(spec.number, plant, req, memory.attempts)
+        table = render_table(rows, spec.knob_names, options.compact) + "\n"
+    user = templates.render(c + "design_user.txt", plant=str(plant),
+                            requirements=req.brief() if options.compact else req.describe(), memory=mem,
+                            feedback=fb, table=table, format=fmt)
     return [{"role": "system", "content": system}, {"role": "user", "content": user}]
 
 
@@ -178,7 +190,7 @@ def trace_iteration(trace: TraceWriter, task: str | None, agent: int, proposer: 
                 success=attempt.success,
                 feedback=(attempt.assessment.feedback() if attempt.assessment else attempt.error) or "",
                 error=attempt.error, tokens={"prompt": answer.prompt_tokens, "completion": answer.completion_tokens},
-                seconds=answer.seconds)
+                seconds=answer.seconds, teach=answer.teach)
 
 
 def run_design(

@@ -22,7 +22,7 @@ from controlagent.llm.grammar import schema_to_gbnf
 from controlagent.llm.runtime import import_llama_cpp, model_loading, physical_cores
 from controlagent.llm.schema import JsonSchema
 from controlagent.llm.templates import ChatTemplate
-from controlagent.models import ModelError, Registry, ResolvedModel, load_registry, resolve_model
+from controlagent.models import ModelError, Registry, ResolvedModel, chosen_adapter, load_registry, resolve_model
 
 
 @dataclass(frozen=True)
@@ -140,7 +140,8 @@ class LlamaCppBackend(ChatBackend):
     model
         Registry name, GGUF path, or None for the registry default.
     adapter
-        LoRA adapter: registry name (kind ``adapter``) or GGUF path; None for none.
+        LoRA adapter: registry name (kind ``adapter``) or GGUF path; None for the
+        registry's default adapter when its base is this model; ``"none"`` for none.
     adapter_scale
         Scale applied to the adapter.
     n_ctx
@@ -185,6 +186,11 @@ class LlamaCppBackend(ChatBackend):
         self._loaded()  # load now, so a broken file fails here and not mid-run
 
     def _adapter(self, adapter: str | Path | None, registry: Registry) -> ResolvedModel | None:
+        """The named adapter; with none named, the registry's default adapter when it fits this model.
+
+        ``"none"`` asks for the bare model.
+        """
+        adapter = chosen_adapter(adapter, self.model.name, registry)
         if adapter is None:
             return None
         resolved = resolve_model(adapter, registry)
