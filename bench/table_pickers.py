@@ -6,7 +6,7 @@ a seeded random row, or the row the expert would take. With iteration (the paper
 budgets) and without (one design per task), it prints ASR per type, so a model's score
 can be read against what blind row choices already reach.
 
-Run: ``python bench/table_pickers.py [--pickers first,last,random,expert] [--once]``.
+Run: ``python bench/table_pickers.py [--pickers first,last,random,expert] [--once] [--limit N]``.
 """
 
 from __future__ import annotations
@@ -45,8 +45,9 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--pickers", default="first,last,random,expert")
     ap.add_argument("--once", action="store_true", help="one design per task (no iteration)")
+    ap.add_argument("--limit", type=int, default=None, help="first N tasks of each type")
     args = ap.parse_args()
-    tasks = load_tasks(resources.files("controleval") / "data")
+    tasks = {t: v[: args.limit] for t, v in load_tasks(resources.files("controleval") / "data").items()}
     print(f"{'picker':8s} " + " ".join(f"{t[:14]:>14s}" for t in TASK_TYPES) + "  overall")
     for how in args.pickers.split(","):
         ok: Counter[str] = Counter()

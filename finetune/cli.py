@@ -165,7 +165,7 @@ def eval_command(
         from controlagent.finetune.export import record_scores
 
         try:
-            path = record_scores(adapter, {name: out / name for name, _ in plan}, sys.argv)
+            path = record_scores(adapter, {name: out / name for name, _ in plan}, sys.argv, out.name)
         except (ControlAgentError, OSError) as exc:
             _fail(exc)
             return

@@ -131,8 +131,9 @@ def register(name: str, adapter: str | Path, checkpoint: str | Path, replace: bo
     return write_provenance(name, adapter, checkpoint)
 
 
-def record_scores(adapter: str, runs: dict[str, Path], command: list[str]) -> Path:
-    """Add the per-type ControlEval scores of ``runs`` (name -> run directory) to the adapter's provenance."""
+def record_scores(adapter: str, runs: dict[str, Path], command: list[str], label: str = "eval") -> Path:
+    """Add the per-type ControlEval scores of ``runs`` (name -> run directory) to the adapter's
+    provenance, under ``controleval[label]`` (one entry per evaluation folder)."""
     from controlagent.models import resolve_model
     from controleval import metrics
     from controleval.report import load_run
@@ -148,6 +149,6 @@ def record_scores(adapter: str, runs: dict[str, Path], command: list[str]) -> Pa
                         "asr": {t: s.asr for t, s in metrics.by_type(run.rows).items()},
                         "mean_iterations": {t: s.mean_iterations for t, s in metrics.by_type(run.rows).items()},
                         "rows": len(run.rows), "options": run.manifest["options"]}
-    record["controleval"] = {"command": " ".join(command), "runs": scores}
+    record.setdefault("controleval", {})[label] = {"command": " ".join(command), "runs": scores}
     path.write_text(json.dumps(record, indent=2) + "\n", "utf-8")
     return path
