@@ -273,7 +273,7 @@ def train(recipe: Recipe, *, resume: bool = False, progress: TextIO | None | boo
         schedule.step()
         optimizer.zero_grad(set_to_none=True)
         step += 1
-        losses.append(float(loss))
+        losses.append(float(loss.detach()))
         if progress:
             rate = (time.perf_counter() - start) / (step - first)
             print(f"step {step}/{total} loss {losses[-1]:.4f} lr {schedule.get_last_lr()[0]:.2e} "
