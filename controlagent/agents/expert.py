@@ -402,11 +402,6 @@ def _first_omegas(f: _Facts, rng: _Range) -> list[tuple[float, str]]:
     return rules
 
 
-def _first_omega(f: _Facts, rng: _Range) -> tuple[float, str]:
-    """Initial crossover from the settling-time goal, with the rule that picked it."""
-    return _first_omegas(f, rng)[0]
-
-
 def _secant(p: _Point, q: _Point | None, target: float) -> float:
     """Log-log step from point p toward Ts = target, slope from q (default Ts ~ 1/omega)."""
     slope = -1.0
@@ -472,11 +467,6 @@ def _next_omegas(f: _Facts, pts: list[_Point]) -> list[tuple[float, str]]:
     else:
         moves += [*downs, keep, *ups]
     return moves
-
-
-def _next_omega(f: _Facts, pts: list[_Point]) -> tuple[float, str]:
-    """The next crossover from the readings so far, with the rule that chose it."""
-    return _next_omegas(f, pts)[0]
 
 
 def _avoid_zones(f: _Facts, w: float, pts: list[_Point]) -> float:

@@ -16,7 +16,7 @@ from typing import Any, Callable, Protocol, Sequence
 
 from controlagent.agents import templates
 from controlagent.agents.specs import AGENTS, AgentSpec
-from controlagent.agents.table import design_table, render_table
+from controlagent.agents.table import Candidate, design_table, render_table
 from controlagent.analysis import evaluate
 from controlagent.errors import ControlAgentError
 from controlagent.loopshape import Controller, loop_shaping
@@ -50,6 +50,7 @@ class DesignContext:
     plant: Plant
     requirements: Requirements
     attempts: tuple[Attempt, ...]
+    table: tuple[list[Candidate], int] | None = None  # this iteration's design table and the expert's row
 
 
 @dataclass(frozen=True)
@@ -106,9 +107,17 @@ class DesignResult:
         }
 
 
+def current_table(spec: AgentSpec, plant: Plant, req: Requirements, memory: DesignMemory,
+                  options: LoopOptions) -> tuple[list[Candidate], int] | None:
+    """This iteration's design table (rows, the expert's row), or None when the prompt carries none."""
+    if not (options.table and options.python_agent):
+        return None
+    return design_table(spec.number, plant, req, memory.attempts)
+
+
 def build_messages(spec: AgentSpec, plant: Plant, req: Requirements, memory: DesignMemory,
-                   options: LoopOptions) -> list[dict[str, str]]:
-    """The exact chat an agent sends at this iteration."""
+                   options: LoopOptions, table: tuple[list[Candidate], int] | None = None) -> list[dict[str, str]]:
+    """The exact chat an agent sends at this iteration (``table``: :func:`current_table`, when already built)."""
     if options.instruction:
         system = templates.load(("compact/" if options.compact else "") + spec.instruction)
     else:
@@ -128,13 +137,12 @@ def build_messages(spec: AgentSpec, plant: Plant, req: Requirements, memory: Des
         fmt = templates.render(c + "response_format.txt", names=", ".join(f"<{n}>" for n in spec.knob_names))
     else:
         fmt = templates.load("response_format_coefficients.txt")
-    table = ""
-    if options.table and options.python_agent:
-        rows, _ = design_table(spec.number, plant, req, memory.attempts)
-        table = render_table(rows, spec.knob_names, options.compact) + "\n"
+    if table is None:
+        table = current_table(spec, plant, req, memory, options)
+    rows = render_table(table[0], spec.knob_names, options.compact) + "\n" if table is not None else ""
     user = templates.render(c + "design_user.txt", plant=str(plant),
                             requirements=req.brief() if options.compact else req.describe(), memory=mem,
-                            feedback=fb, table=table, format=fmt)
+                            feedback=fb, table=rows, format=fmt)
     return [{"role": "system", "content": system}, {"role": "user", "content": user}]
 
 
@@ -211,8 +219,9 @@ def run_design(
     start = time.perf_counter()
     ptok = ctok = 0
     for k in range(1, budget + 1):
-        messages = build_messages(spec, plant, req, memory, options)
-        context = DesignContext(spec, plant, req, tuple(memory.attempts))
+        table = current_table(spec, plant, req, memory, options)
+        messages = build_messages(spec, plant, req, memory, options, table)
+        context = DesignContext(spec, plant, req, tuple(memory.attempts), table)
         answer = proposer.propose(messages, schema, context, options)
         attempt = realise(answer, spec, plant, req, options.python_agent)
         memory.add(attempt)

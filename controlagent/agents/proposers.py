@@ -60,7 +60,8 @@ class ExpertProposer:
         spec = context.spec
         teach = True
         if options.table and options.python_agent:
-            rows, pick = design_table(spec.number, context.plant, context.requirements, context.attempts)
+            rows, pick = context.table or design_table(spec.number, context.plant, context.requirements,
+                                                       context.attempts)
             design, parameter = f"Row {label(pick)}: {rows[pick].rule}.", rows[pick].parameter
         else:
             p = propose(spec.number, context.plant, context.requirements, context.attempts)
