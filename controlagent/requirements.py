@@ -50,25 +50,28 @@ class Requirements:
         """One line an engineer (or an LLM) reads, e.g. ``PM >= 60 deg, 0.5 <= Ts <= 3 s``."""
         parts = [f"phase margin >= {self.phase_margin_min:g} deg",
                  f"settling time (2%) between {self.settling_time_min:g} s and {self.settling_time_max:g} s"]
-        if self.steadystate_error_max is not None:
-            parts.append(f"steady-state error <= {self.steadystate_error_max:g}")
-        if self.gain_margin_min is not None:
-            parts.append(f"gain margin >= {self.gain_margin_min:g} dB")
-        if self.overshoot_max is not None:
-            parts.append(f"overshoot <= {self.overshoot_max:g}%")
-        return "closed-loop stable, " + ", ".join(parts)
+        return "closed-loop stable, " + ", ".join(parts + self._optional(long=True))
 
     def brief(self) -> str:
         """The compact prompts' line, e.g. ``stable, PM >= 60 deg, Ts in [0.5, 3] s, sse <= 0.0001``."""
         parts = [f"stable, PM >= {self.phase_margin_min:.4g} deg",
                  f"Ts in [{self.settling_time_min:.4g}, {self.settling_time_max:.4g}] s"]
-        if self.steadystate_error_max is not None:
-            parts.append(f"sse <= {self.steadystate_error_max:.4g}")
-        if self.gain_margin_min is not None:
-            parts.append(f"GM >= {self.gain_margin_min:.4g} dB")
-        if self.overshoot_max is not None:
-            parts.append(f"overshoot <= {self.overshoot_max:.4g}%")
-        return ", ".join(parts)
+        return ", ".join(parts + self._optional(long=False))
+
+    def _optional(self, long: bool) -> list[str]:
+        """The optional requirements that are set, in full words (``:g``) or short (4 digits)."""
+        out = []
+        for field_, name, short, op, unit in _OPTIONAL:
+            value = getattr(self, field_)
+            if value is not None:
+                out.append(f"{name if long else short} {op} {value:{'g' if long else '.4g'}}{unit}")
+        return out
+
+
+#: (field, long name, short name, operator, unit) of the optional requirements, in prompt order.
+_OPTIONAL = (("steadystate_error_max", "steady-state error", "sse", "<=", ""),
+             ("gain_margin_min", "gain margin", "GM", ">=", " dB"),
+             ("overshoot_max", "overshoot", "overshoot", "<=", "%"))
 
 
 def _finite(name: str, v: Any) -> float:
@@ -118,6 +121,7 @@ class Verdict:
     measured: float | bool | None
     required: str
     message: str
+    brief: str = ""  # the failure in a few words, for compact prompts (empty when ok)
 
 
 @dataclass(frozen=True)
@@ -137,26 +141,7 @@ class Assessment:
 
     def brief(self) -> str:
         """The failures in a few words with their numbers, for compact prompts."""
-        out = []
-        for key in self.failed:
-            v = self.verdicts[key]
-            m = v.measured
-            if key == "stability":
-                out.append("unstable")
-            elif key == "settling_time":
-                if m is None:
-                    out.append("never settles")
-                else:
-                    lo, hi = (float(x) for x in v.required.removeprefix("in [").removesuffix("] s").split(", "))
-                    slow = "longer" in v.message  # the verdict knows the side; the printed window is rounded
-                    out.append(f"Ts {m:.4g} s > {hi:.4g} s, too slow" if slow else f"Ts {m:.4g} s < {lo:.4g} s, too fast")
-            elif m is None:
-                out.append(f"{key.replace('_', ' ')} undefined")
-            else:
-                name = {"phase_margin": "PM", "steadystate_error": "sse", "gain_margin": "GM"}.get(key, key)
-                out.append(f"{name} {m:.4g} short of {v.required}" if v.required.startswith(">=") else
-                           f"{name} {m:.4g} over {v.required}")
-        return "; ".join(out)
+        return "; ".join(v.brief for v in self.verdicts.values() if not v.ok)
 
     def to_dict(self) -> dict[str, Any]:
         def val(x: Any) -> Any:
@@ -174,24 +159,27 @@ def assess(perf: Performance, req: Requirements) -> Assessment:
         worst = max((p.real for p in perf.closed_loop_poles), default=float("nan"))
         where = f" (a closed-loop pole sits at real part {worst:.3g})" if math.isfinite(worst) else ""
         v["stability"] = Verdict(False, False, "stable",
-                                 f"The closed loop is unstable{where}; no settling time exists.")
+                                 f"The closed loop is unstable{where}; no settling time exists.", "unstable")
     pm, pm_min = perf.phase_margin, req.phase_margin_min
     if pm >= pm_min:
         v["phase_margin"] = Verdict(True, pm, f">= {pm_min:g} deg", f"Phase margin {_deg(pm)} meets {pm_min:g} deg.")
     else:
         v["phase_margin"] = Verdict(False, pm, f">= {pm_min:g} deg",
                                     f"Phase margin is {_deg(pm)}, short of the required {pm_min:g} deg "
-                                    f"by {pm_min - pm:.1f} deg: the loop needs more phase at crossover.")
+                                    f"by {pm_min - pm:.1f} deg: the loop needs more phase at crossover.",
+                                    f"PM {pm:.4g} short of >= {pm_min:g} deg")
     ts, lo, hi = perf.settling_time, req.settling_time_min, req.settling_time_max
     window = f"in [{lo:g}, {hi:g}] s"
     if ts is None:
-        v["settling_time"] = Verdict(False, None, window, "The response never settles, so the settling-time window cannot be met.")
+        v["settling_time"] = Verdict(False, None, window, "The response never settles, so the settling-time window "
+                                     "cannot be met.", "never settles")
     elif ts > hi:
         v["settling_time"] = Verdict(False, ts, window, f"Settling time {ts:.4g} s is longer than the allowed {hi:g} s "
-                                     f"({(ts - hi) / hi * 100:.0f}% too slow): the response must be faster.")
+                                     f"({(ts - hi) / hi * 100:.0f}% too slow): the response must be faster.",
+                                     f"Ts {ts:.4g} s > {hi:.4g} s, too slow")
     elif ts < lo:
         v["settling_time"] = Verdict(False, ts, window, f"Settling time {ts:.4g} s is shorter than the allowed minimum {lo:g} s: "
-                                     "the response is faster than asked for.")
+                                     "the response is faster than asked for.", f"Ts {ts:.4g} s < {lo:.4g} s, too fast")
     else:
         v["settling_time"] = Verdict(True, ts, window, f"Settling time {ts:.4g} s lies inside [{lo:g}, {hi:g}] s.")
     if req.steadystate_error_max is not None:
@@ -200,20 +188,22 @@ def assess(perf: Performance, req: Requirements) -> Assessment:
         msg = (f"Steady-state error {e:.3g} is within {emax:g}." if ok else
                "The steady-state error is undefined because the loop is unstable." if e is None else
                f"Steady-state error {e:.3g} exceeds {emax:g}: more low-frequency loop gain is needed.")
-        v["steadystate_error"] = Verdict(ok, e, f"<= {emax:g}", msg)
+        brief = "" if ok else "steadystate error undefined" if e is None else f"sse {e:.4g} over <= {emax:g}"
+        v["steadystate_error"] = Verdict(ok, e, f"<= {emax:g}", msg, brief)
     if req.gain_margin_min is not None:
         gm, gmin = perf.gain_margin, req.gain_margin_min
         ok = gm >= gmin
         msg = (f"Gain margin {_db(gm)} meets {gmin:g} dB." if ok else
                f"Gain margin {_db(gm)} is below the required {gmin:g} dB.")
-        v["gain_margin"] = Verdict(ok, gm, f">= {gmin:g} dB", msg)
+        v["gain_margin"] = Verdict(ok, gm, f">= {gmin:g} dB", msg, "" if ok else f"GM {gm:.4g} short of >= {gmin:g} dB")
     if req.overshoot_max is not None:
         os_, omax = perf.overshoot, req.overshoot_max
         ok = os_ is not None and os_ <= omax
         msg = (f"Overshoot {os_:.3g}% is within {omax:g}%." if ok else
                "The overshoot is undefined because the response does not settle." if os_ is None else
                f"Overshoot {os_:.3g}% exceeds {omax:g}%: the loop is too lightly damped.")
-        v["overshoot"] = Verdict(ok, os_, f"<= {omax:g}%", msg)
+        brief = "" if ok else "overshoot undefined" if os_ is None else f"overshoot {os_:.4g} over <= {omax:g}%"
+        v["overshoot"] = Verdict(ok, os_, f"<= {omax:g}%", msg, brief)
     return Assessment(all(x.ok for x in v.values()), v)
 
 
