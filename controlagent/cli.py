@@ -184,12 +184,14 @@ def design(
     temperature: Optional[float] = typer.Option(None, "--temperature", help="Sampling temperature."),
     compact: Optional[bool] = typer.Option(None, "--compact/--full", help="Short prompts (default for local llama.cpp "
                                            "models and the shipped agent) or the full ones (default for HTTP models)."),
+    protocol: str = typer.Option("assisted", "--protocol", help="paper: the model writes every number (the paper's "
+                                 "protocol); assisted: Python's design table is in the prompt."),
     trust_router: bool = typer.Option(False, "--trust-router", help="Use the LLM's routing even when it disagrees with the computed class."),
     out: Path = typer.Option(Path("design-out"), "--out", help="Folder for report.md, trace.jsonl, bode.png, step.png."),
     as_json: bool = typer.Option(False, "--json", help="Print one JSON object at the end (progress goes to stderr)."),
 ) -> None:
     """Design a controller with an LLM agent (or the expert engineer), verified by Python."""
-    from controlagent.agents.loop import LoopOptions, run_design
+    from controlagent.agents.loop import LoopOptions, check_protocol, run_design
     from controlagent.agents.router import route as route_plant
     from controlagent.agents.specs import AGENTS
     from controlagent.analysis import evaluate as run_eval
@@ -200,6 +202,7 @@ def design(
 
     try:
         g, req = parse_request(plant, pm, ts, sse, gm, overshoot)
+        check_protocol(protocol)
     except ControlAgentError as exc:
         fail(str(exc))
         return
@@ -211,9 +214,10 @@ def design(
             proposer, chat = ExpertProposer(), None
         else:
             from controlagent.agents.proposers import ChatProposer
-            from controlagent.llm.factory import make_backend
+            from controlagent.llm.factory import make_backend, protocol_adapter
 
             say("loading model ...")
+            adapter = protocol_adapter(backend, model, adapter, protocol)
             chat = make_backend(backend, model=model, adapter=adapter, base_url=base_url, api_key_env=api_key_env)
             proposer = ChatProposer(chat, adapter)
         rt = route_plant(g, req, chat, trust_llm=trust_router, seed=seed)
@@ -223,8 +227,8 @@ def design(
     if not rt.agreed:
         say(f"router: the LLM chose agent {rt.llm_agent}, the plant is class {rt.computed_agent}; using {rt.agent}")
     spec = AGENTS[rt.agent]
-    say(f"agent {spec.number} ({AGENT_CLASSES[spec.number]}), budget {max_iter or spec.budget}, backend "
-        f"{proposer.backend} ({proposer.model})")
+    say(f"agent {spec.number} ({AGENT_CLASSES[spec.number]}), budget {max_iter or spec.budget}, {protocol} protocol, "
+        f"backend {proposer.backend} ({proposer.model}{', adapter ' + proposer.adapter if proposer.adapter else ''})")
     out.mkdir(parents=True, exist_ok=True)
     trace_path = out / "trace.jsonl"
     trace_path.unlink(missing_ok=True)
@@ -234,10 +238,10 @@ def design(
 
     if compact is None:
         compact = proposer.backend == "llamacpp"
-    options = LoopOptions(max_iter=max_iter, compact=compact, seed=seed, temperature=temperature)
+    options = LoopOptions(max_iter=max_iter, compact=compact, protocol=protocol, seed=seed, temperature=temperature)
     with TraceWriter(trace_path) as tw:
         tw.write("route", task=None, plant=g.to_dict(), requirements=req.to_dict(), backend=proposer.backend,
-                 model=proposer.model, **rt.to_dict())
+                 model=proposer.model, protocol=protocol, **rt.to_dict())
         result = run_design(g, req, proposer, spec, options, trace=tw, on_iteration=progress)
     if chat is not None:
         chat.close()
@@ -255,7 +259,7 @@ def design(
     (out / "report.md").write_text(design_report(g, req, rt, result, proposer.backend, proposer.model,
                                                  proposer.adapter, table, plots), encoding="utf-8")
     if as_json:
-        payload = {**result.to_dict(), "route": rt.to_dict(), "trace": str(trace_path),
+        payload = {**result.to_dict(), "protocol": protocol, "route": rt.to_dict(), "trace": str(trace_path),
                    "report": str(out / "report.md"), "plots": plots}
         typer.echo(json.dumps(payload, indent=2))
     else:

@@ -9,6 +9,8 @@ import math
 from dataclasses import dataclass, field
 from typing import Sequence
 
+import numpy as np
+
 from controlagent.analysis import Performance
 from controlagent.loopshape import Controller
 from controlagent.requirements import Assessment, Requirements, normalised_errors
@@ -66,6 +68,42 @@ def brief_attempt(i: int, a: Attempt) -> str:
     return f"#{i} {knobs} PM {_num(p.phase_margin, ' deg')}, Ts {_num(p.settling_time, ' s')}"
 
 
+def paper_attempt(i: int, a: Attempt, req: Requirements, stable_plant: bool) -> str:
+    """A paper-protocol memory line with each figure's verdict, two significant digits.
+
+    E.g. ``#1 [2.3, 3, 3] PM 4.5 deg short, Ts 36 s slow``; an unstable loop or a
+    response that never settles reads ``unstable``.
+    """
+    knobs = "[" + ", ".join(_two(v) for v in a.parameter) + "]"
+    if a.performance is None:
+        return f"#{i} {knobs} rejected: {a.error}"
+    p = a.performance
+    if not p.stable or p.settling_time is None or not math.isfinite(p.settling_time):
+        return f"#{i} {knobs} unstable"
+    pm = "inf" if math.isinf(p.phase_margin) else _two(p.phase_margin)
+    short = " short" if p.phase_margin < req.phase_margin_min else ""
+    ts = p.settling_time
+    side = "slow" if ts > req.settling_time_max else "fast" if ts < req.settling_time_min else "ok"
+    return f"#{i} {knobs} PM {pm} deg{short}, Ts {_two(ts)} s {side}"
+
+
+def round_to(x: float, digits: int) -> float:
+    """``x`` rounded to ``digits`` significant digits (0, inf and NaN unchanged)."""
+    if x == 0 or not math.isfinite(x):
+        return x
+    return float(f"{x:.{digits}g}")
+
+
+def number(x: float) -> str:
+    """Plain decimal text of a number, never scientific: ``140``, ``0.00055``, ``3``."""
+    return np.format_float_positional(x, trim="-")
+
+
+def _two(x: float) -> str:
+    """Two significant digits in plain decimals."""
+    return number(round_to(x, 2))
+
+
 def best_attempt(attempts: Sequence[Attempt], req: Requirements) -> Attempt | None:
     """The successful attempt, else the closest failure (stable first, then smallest errors)."""
     scored = []
@@ -91,7 +129,10 @@ class DesignMemory:
     def add(self, attempt: Attempt) -> None:
         self.attempts.append(attempt)
 
-    def render(self, compact: bool = False) -> list[str]:
+    def render(self, compact: bool = False, paper: tuple[Requirements, bool] | None = None) -> list[str]:
+        """Memory lines; ``paper`` = (requirements, plant is stable) gives the paper-protocol form."""
+        if paper is not None:
+            return [paper_attempt(i + 1, a, *paper) for i, a in enumerate(self.attempts)]
         if compact:
             return [brief_attempt(i + 1, a) for i, a in enumerate(self.attempts)]
         return [describe_attempt(i + 1, a, self.names) for i, a in enumerate(self.attempts)]

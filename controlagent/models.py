@@ -79,6 +79,7 @@ class Registry:
     default: str
     user_file: Path = field(default_factory=lambda: config_dir() / USER_REGISTRY)
     default_adapter: str | None = None  # loaded on its base model when no adapter is named
+    paper_adapter: str | None = None  # the same for the paper protocol (docs/protocols.md)
 
     def get(self, name: str) -> ModelEntry:
         """The entry called `name`; a :class:`ModelError` naming the known ones otherwise."""
@@ -115,6 +116,7 @@ def load_registry(user_file: str | Path | None = None) -> Registry:
     user_path = Path(user_file) if user_file is not None else config_dir() / USER_REGISTRY
     entries, default = dict(shipped[0]), shipped[1]
     default_adapter = _default_adapter(shipped_text, "shipped registry")
+    paper_adapter = _default_adapter(shipped_text, "shipped registry", key="paper_adapter")
     if user_path.exists():
         try:
             text = user_path.read_text("utf-8")
@@ -124,32 +126,35 @@ def load_registry(user_file: str | Path | None = None) -> Registry:
         entries.update(user_entries)
         default = user_default or default
         default_adapter = _default_adapter(text, str(user_path), default_adapter)
+        paper_adapter = _default_adapter(text, str(user_path), paper_adapter, key="paper_adapter")
     if default not in entries:
         raise ModelError(f"default model {default!r} is not in the registry")
-    if default_adapter is not None:
-        entry = entries.get(default_adapter)
-        if entry is None or entry.kind != "adapter":
-            raise ModelError(f"default_adapter {default_adapter!r} is not an adapter of the registry")
-    return Registry(entries, default, user_path, default_adapter)
+    for key, name in (("default_adapter", default_adapter), ("paper_adapter", paper_adapter)):
+        entry = entries.get(name) if name is not None else None
+        if name is not None and (entry is None or entry.kind != "adapter"):
+            raise ModelError(f"{key} {name!r} is not an adapter of the registry")
+    return Registry(entries, default, user_path, default_adapter, paper_adapter)
 
 
-def chosen_adapter(adapter: str | Path | None, model: str, registry: Registry) -> str | Path | None:
+def chosen_adapter(adapter: str | Path | None, model: str, registry: Registry,
+                   protocol: str = "assisted") -> str | Path | None:
     """The adapter a llama.cpp model runs with: the one named, else the registry's default
-    adapter when its base is ``model``; ``"none"`` (any case) means the bare model."""
+    adapter for the protocol (``default_adapter``, or ``paper_adapter`` for the paper
+    protocol) when its base is ``model``; ``"none"`` (any case) means the bare model."""
     if adapter is None:
-        name = registry.default_adapter
+        name = registry.paper_adapter if protocol == "paper" else registry.default_adapter
         return name if name is not None and registry.entries[name].base == model else None
     return None if str(adapter).lower() == "none" else adapter
 
 
-def _default_adapter(text: str, where: str, current: str | None = None) -> str | None:
-    """The ``default_adapter`` key of a registry file (``""`` turns a shipped one off)."""
+def _default_adapter(text: str, where: str, current: str | None = None, key: str = "default_adapter") -> str | None:
+    """A default-adapter key of a registry file (``""`` turns a shipped one off)."""
     try:
-        value = tomllib.loads(text).get("default_adapter", current)
+        value = tomllib.loads(text).get(key, current)
     except tomllib.TOMLDecodeError as exc:
         raise ModelError(f"{where}: invalid TOML: {exc}") from None
     if value is not None and not isinstance(value, str):
-        raise ModelError(f"{where}: default_adapter must be an adapter name")
+        raise ModelError(f"{where}: {key} must be an adapter name")
     return value or None
 
 

@@ -39,9 +39,12 @@ def _local_llm(method: str, backend: str | None) -> bool:
 def run_command(
     out: Path = typer.Option(..., "--out", help="Run directory (created, or resumed when it holds the same run)."),
     tasks: str = typer.Option("builtin", "--tasks", help="'builtin' or a directory of <type>_data.json files."),
-    method: str = typer.Option("controlagent", "--method", help="controlagent, expert, pidtune, zero-shot, "
-                               "zero-shot-cot, few-shot, few-shot-cot, no-iteration, no-instruction, no-python, "
-                               "no-feedback, no-table."),
+    method: str = typer.Option("controlagent", "--method", help="controlagent, expert, stepwise, hand-rule, pidtune, "
+                               "zero-shot, zero-shot-cot, few-shot, few-shot-cot, no-iteration, no-instruction, "
+                               "no-python, no-feedback."),
+    protocol: Optional[str] = typer.Option(None, "--protocol", help="paper (the model writes every number) or "
+                                           "assisted (Python's design table in the prompt); default: the method's "
+                                           "(assisted for the loop methods, paper for the others)."),
     backend: Optional[str] = typer.Option(None, "--backend", help="llamacpp | openai (default: config or llamacpp)."),
     model: Optional[str] = typer.Option(None, "--model", help="Registry name or GGUF path; the model name for openai."),
     adapter: Optional[str] = typer.Option(None, "--adapter", help="LoRA adapter: registry name or GGUF path "
@@ -68,7 +71,7 @@ def run_command(
         if compact is None:
             compact = _local_llm(method, backend)
         config = RunConfig(method, backend, model, adapter, base_url, api_key_env, max_iter, seed, temperature,
-                           max_tokens, compact)
+                           max_tokens, compact, protocol=protocol)
         config.check()
         task_set = load_task_set(tasks)
         if task_set.note:

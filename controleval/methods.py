@@ -2,6 +2,8 @@
 
 * ``controlagent``: the design loop with a language model (any backend, model, adapter);
 * ``expert``: the rule-based expert engineer through the same loop (no LLM);
+* ``stepwise``, ``hand-rule``: the paper-protocol teacher and the crude floor
+  (:mod:`controlagent.agents.rules`), through the same loop;
 * ``no-iteration``, ``no-instruction``, ``no-python``, ``no-feedback``: the paper's
   ablations, i.e. the loop with one :class:`~controlagent.agents.loop.LoopOptions` switch off;
 * ``zero-shot``, ``zero-shot-cot``, ``few-shot``, ``few-shot-cot``: one LLM call that must
@@ -24,8 +26,8 @@ from pathlib import Path
 from typing import Any
 
 from controlagent.agents import templates
-from controlagent.agents.loop import (Answer, DesignContext, DesignResult, LoopOptions, realise, run_design,
-                                      trace_iteration)
+from controlagent.agents.loop import (PROTOCOLS, Answer, DesignContext, DesignResult, LoopOptions, check_protocol,
+                                      realise, run_design, trace_iteration)
 from controlagent.agents.specs import AGENTS
 from controlagent.analysis import evaluate
 from controlagent.errors import ControlAgentError
@@ -54,22 +56,32 @@ class Method:
     few_shot: bool = False
     cot: bool = False
     llm: bool = True
+    rule: str | None = None  # a rule proposer of :data:`controlagent.agents.proposers.RULES`
+    protocols: tuple[str, ...] = PROTOCOLS[::-1]  # those it runs in; the first is its default
 
+
+PAPER = ("paper",)
 
 METHODS: dict[str, Method] = {m.name: m for m in (
     Method("controlagent", "loop", "iterative agent loop with a language model"),
-    Method("expert", "loop", "the rule-based expert engineer through the same loop", llm=False),
+    Method("expert", "loop", "the rule-based expert engineer through the same loop", llm=False, rule="expert"),
+    Method("stepwise", "loop", "the paper-protocol teacher: steps a small model can compute", llm=False,
+           rule="stepwise", protocols=PAPER),
+    Method("hand-rule", "loop", "the crude floor: 4/Ts, fixed shape, one significant digit", llm=False,
+           rule="hand-rule", protocols=PAPER),
     Method("no-iteration", "loop", "agent loop stopped after its first design", LoopOptions(iterate=False)),
     Method("no-instruction", "loop", "agent loop without the design instruction", LoopOptions(instruction=False)),
     Method("no-python", "loop", "agent loop where the LLM computes K(s) itself", LoopOptions(python_agent=False)),
     Method("no-feedback", "loop", "agent loop with memory but no failure messages", LoopOptions(feedback=False)),
-    Method("no-table", "loop", "agent loop without Python's table of candidate designs", LoopOptions(table=False)),
-    Method("zero-shot", "oneshot", "one call asking for the coefficients of K(s)"),
-    Method("zero-shot-cot", "oneshot", "one call, reasoning first, then the coefficients", cot=True),
-    Method("few-shot", "oneshot", "one call with two solved tasks of the same type", few_shot=True),
+    Method("zero-shot", "oneshot", "one call asking for the coefficients of K(s)", protocols=PAPER),
+    Method("zero-shot-cot", "oneshot", "one call, reasoning first, then the coefficients", cot=True,
+           protocols=PAPER),
+    Method("few-shot", "oneshot", "one call with two solved tasks of the same type", few_shot=True,
+           protocols=PAPER),
     Method("few-shot-cot", "oneshot", "one call with two solved tasks and their reasoning", few_shot=True,
-           cot=True),
-    Method("pidtune", "pidtune", "frequency-domain PID tuner given the phase margin and a crossover", llm=False),
+           cot=True, protocols=PAPER),
+    Method("pidtune", "pidtune", "frequency-domain PID tuner given the phase margin and a crossover", llm=False,
+           protocols=PAPER),
 )}
 
 
@@ -101,10 +113,21 @@ class RunConfig:
     compact: bool = False
     n_threads: int | None = None
     perturb: float = 0.0
+    protocol: str | None = None  # None: the method's default (:attr:`Method.protocols`)
+
+    @property
+    def run_protocol(self) -> str:
+        """The protocol this run uses: the one asked for, else the method's default."""
+        return self.protocol or get_method(self.method).protocols[0]
 
     def check(self) -> Method:
-        """The method, after refusing LLM options on methods that use no language model."""
+        """The method, after refusing options that do not fit it (LLM options, protocol)."""
         method = get_method(self.method)
+        if self.protocol is not None:
+            check_protocol(self.protocol)
+            if self.protocol not in method.protocols:
+                raise MethodError(f"method {method.name!r} runs only in the {' or '.join(method.protocols)} "
+                                  f"protocol, not {self.protocol!r}")
         if (self.backend or "").lower() == "expert":
             raise MethodError("the expert is a method of its own: use --method expert, without --backend")
         if not method.llm:
@@ -112,8 +135,8 @@ class RunConfig:
                      if getattr(self, k) is not None]
             if given:
                 raise MethodError(f"method {method.name!r} uses no language model; drop {', '.join(given)}")
-        if self.perturb and method.name != "expert":
-            raise MethodError("perturbed first answers are a teacher option of --method expert")
+        if self.perturb and method.rule is None:
+            raise MethodError("perturbed first answers are a teacher option of the rule methods (expert, stepwise)")
         if self.max_iter is not None and self.max_iter < 1:
             raise MethodError(f"--max-iter must be at least 1, got {self.max_iter}")
         return method
@@ -138,6 +161,7 @@ class Row:
     reason: str
     tokens: dict[str, int] = field(default_factory=lambda: {"prompt": 0, "completion": 0})
     seconds: float = 0.0
+    protocol: str = "assisted"  # rows written before protocols existed were assisted runs
 
     @property
     def key(self) -> tuple[str, int, int]:
@@ -235,18 +259,19 @@ class Solver:
         self.method = config.check()
         self.chat: Any = None
         self.proposer: Any = None
-        if self.method.name == "expert":
-            from controlagent.agents.proposers import ExpertProposer
+        if self.method.rule is not None:
+            from controlagent.agents.proposers import RuleProposer
 
-            self.proposer = ExpertProposer(config.perturb, config.seed)
+            self.proposer = RuleProposer(self.method.rule, config.perturb, config.seed)
         elif self.method.llm:
             from controlagent.agents.proposers import ChatProposer
-            from controlagent.llm.factory import make_backend
+            from controlagent.llm.factory import make_backend, protocol_adapter
 
             extra = {"n_threads": config.n_threads} if config.n_threads else {}
-            self.chat = make_backend(config.backend, model=config.model, adapter=config.adapter,
+            adapter = protocol_adapter(config.backend, config.model, config.adapter, config.run_protocol)
+            self.chat = make_backend(config.backend, model=config.model, adapter=adapter,
                                      base_url=config.base_url, api_key_env=config.api_key_env, **extra)
-            self.proposer = ChatProposer(self.chat, config.adapter)
+            self.proposer = ChatProposer(self.chat, adapter)
         else:
             self.proposer = _PidTuner()
 
@@ -254,7 +279,7 @@ class Solver:
         """The method's loop switches with this run's budget and sampling settings."""
         c = self.config
         return dataclasses.replace(self.method.switches, max_iter=c.max_iter, compact=c.compact,
-                                   temperature=c.temperature, max_tokens=c.max_tokens,
+                                   protocol=c.run_protocol, temperature=c.temperature, max_tokens=c.max_tokens,
                                    seed=trial_seed(c.seed, trial))
 
     def solve(self, task: Task, trial: int, trace: Path | None = None) -> Row:
@@ -266,6 +291,7 @@ class Solver:
         try:
             if tw is not None:
                 tw.write(TASK_RECORD, task=key, type=task.type, id=task.id, trial=trial, method=self.method.name,
+                         protocol=self.config.run_protocol,
                          plant=task.plant.to_dict(), requirements=task.requirements.to_dict(),
                          gain_margin_min=task.gain_margin_min, overshoot_max=task.overshoot_max)
             if self.method.kind == "loop":
@@ -283,7 +309,7 @@ class Solver:
                     os.replace(partial, trace)
                 else:
                     partial.unlink(missing_ok=True)
-        return _row(task, trial, self.method.name, result)
+        return _row(task, trial, self.method.name, result, self.config.run_protocol)
 
     def _one_call(self, task: Task, trial: int, tw: TraceWriter | None, key: str) -> DesignResult:
         start = time.perf_counter()
@@ -334,7 +360,7 @@ class Solver:
             self.chat = None
 
 
-def _row(task: Task, trial: int, method: str, result: DesignResult) -> Row:
+def _row(task: Task, trial: int, method: str, result: DesignResult, protocol: str) -> Row:
     """The results line of one design, with the gain-margin verdict of its final design."""
     d = result.to_dict()
     best = result.best
@@ -342,4 +368,4 @@ def _row(task: Task, trial: int, method: str, result: DesignResult) -> Row:
                       and assess(best.performance, task.requirements_with_gain_margin()).success)
     return Row(task.type, task.id, trial, method, result.agent, bool(d["success"]), success_gm, result.iterations,
                d["parameters"], d["controller"], d["metrics"], d["verdicts"], d["reason"], d["tokens"],
-               round(result.seconds, 6))
+               round(result.seconds, 6), protocol)

@@ -54,7 +54,7 @@ MANIFEST_VERSION = 1
 #: Seed of the generated task set used when no shipped ControlEval data is installed.
 BUILTIN_SEED = 0
 #: Manifest entries a resumed run must share with the run that made the directory.
-IDENTITY = ("method", "backend", "model", "adapter", "base_url", "files", "options", "seed", "tasks")
+IDENTITY = ("method", "protocol", "backend", "model", "adapter", "base_url", "files", "options", "seed", "tasks")
 
 Key = tuple[str, int, int]
 
@@ -204,8 +204,11 @@ def describe_backend(config: RunConfig) -> dict[str, Any]:
     manifest check happens before anything slow.
     """
     method = config.check()
-    if method.name == "expert":
-        return {"backend": "expert", "model": "expert-rules", "adapter": None, "base_url": None, "files": {}}
+    if method.rule is not None:
+        from controlagent.agents.proposers import RuleProposer
+
+        rule = RuleProposer(method.rule)
+        return {"backend": rule.backend, "model": rule.model, "adapter": None, "base_url": None, "files": {}}
     if not method.llm:
         return {"backend": "none", "model": method.name, "adapter": None, "base_url": None, "files": {}}
     from controlagent.config import load_config
@@ -221,7 +224,7 @@ def describe_backend(config: RunConfig) -> dict[str, Any]:
         model = resolve_model(cfg.model, registry)
         out["model"] = model.name
         out["files"]["model"] = _file_entry(model.name, model.path)
-        name = chosen_adapter(cfg.adapter, model.name, registry)
+        name = chosen_adapter(cfg.adapter, model.name, registry, config.run_protocol)
         out["adapter"] = None
         if name is not None:
             adapter = resolve_model(name, registry)
@@ -237,6 +240,7 @@ def build_manifest(config: RunConfig, task_set: TaskSet, selected: Mapping[str, 
     return {
         "manifest_version": MANIFEST_VERSION,
         "method": config.method,
+        "protocol": config.run_protocol,
         **dict(backend),
         "options": {"max_iter": config.max_iter, "temperature": config.temperature, "max_tokens": config.max_tokens,
                     "compact": config.compact, **({"perturb": config.perturb} if config.perturb else {})},
@@ -271,6 +275,7 @@ def read_manifest(run_dir: str | os.PathLike[str]) -> dict[str, Any]:
 
 
 def _check_identity(old: Mapping[str, Any], new: Mapping[str, Any], run_dir: Path) -> None:
+    old = {"protocol": "assisted", **old}  # manifests from before protocols were assisted runs
     diffs = [f"{k}: {json.dumps(old.get(k))} there, {json.dumps(new.get(k))} now" for k in IDENTITY
              if old.get(k) != new.get(k)]
     if diffs:

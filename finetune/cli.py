@@ -32,8 +32,11 @@ def teacher_command(
     workers: int = typer.Option(1, "--workers"),
     perturb: float = typer.Option(0.4, "--perturb", help="Share of tasks run a second time from a deliberately "
                                   "wrong first bandwidth (not trained on), so traces show recoveries from feedback."),
+    protocol: str = typer.Option("assisted", "--protocol", help="paper or assisted: the prompts the traces hold."),
+    teacher: Optional[str] = typer.Option(None, "--teacher", help="Rule method that answers: expert or stepwise "
+                                          "(default: expert when assisted, stepwise when paper)."),
 ) -> None:
-    """Run the rule-based expert on generated tasks and keep its design traces."""
+    """Run a rule-based teacher on generated tasks and keep its design traces."""
     from controlagent.finetune.data import run_teacher
 
     try:
@@ -43,7 +46,7 @@ def teacher_command(
         return
     try:
         for d in run_teacher(seed_list, out, compact=compact, types=types, limit=limit, workers=workers,
-                             perturb=perturb):
+                             perturb=perturb, protocol=protocol, teacher=teacher):
             typer.echo(str(d))
     except (ControlAgentError, ValueError) as exc:
         _fail(exc)
@@ -117,15 +120,19 @@ def export_command(
 @finetune_app.command("eval")
 def eval_command(
     out: Path = typer.Option(..., "--out", help="Folder for the runs (base/, adapter/, ...) and compare.md."),
-    adapter: str = typer.Option("controlagent-smollm2-135m", "--adapter", help="Adapter: registry name or GGUF path."),
+    adapter: Optional[str] = typer.Option(None, "--adapter", help="Adapter: registry name or GGUF path (default: the "
+                                          "shipped agent of the protocol)."),
     model: Optional[str] = typer.Option(None, "--model", help="Base model (default: the registry default)."),
     tasks: str = typer.Option("builtin", "--tasks", help="'builtin' (the evaluation set) or a task directory."),
     types: Optional[str] = typer.Option(None, "--types", help="Comma-separated task types (default all)."),
     limit: Optional[int] = typer.Option(None, "--limit", help="Only the first N tasks of each type."),
     max_iter: Optional[int] = typer.Option(None, "--max-iter", help="Iteration budget (default: the agents')."),
     workers: int = typer.Option(1, "--workers", help="Parallel worker processes."),
-    reference: str = typer.Option("expert,pidtune", "--reference", help="Methods without an LLM to run alongside "
-                                  "(comma-separated; empty for none)."),
+    protocol: str = typer.Option("assisted", "--protocol", help="paper or assisted: the protocol base, adapter and "
+                                 "the loop references run in."),
+    reference: Optional[str] = typer.Option(None, "--reference", help="Methods without an LLM to run alongside "
+                                            "(comma-separated; empty for none; default expert,pidtune when "
+                                            "assisted, expert,stepwise,hand-rule,pidtune when paper)."),
     skip_base: bool = typer.Option(False, "--skip-base", help="Do not run the untuned base model."),
     record: bool = typer.Option(False, "--record", help="Write the measured scores into the adapter's "
                                 "provenance file (NAME.provenance.json beside the GGUF)."),
@@ -141,13 +148,32 @@ def eval_command(
     from controleval.report import compare
     from controleval.runner import load_task_set, run
 
+    from controleval.methods import get_method
+
     selected = [t.strip() for t in types.split(",") if t.strip()] if types else None
+    if reference is None:
+        reference = "expert,stepwise,hand-rule,pidtune" if protocol == "paper" else "expert,pidtune"
+    if adapter is None:
+        from controlagent.models import load_registry
+
+        try:
+            registry = load_registry()
+        except ControlAgentError as exc:
+            _fail(exc)
+            return
+        adapter = registry.paper_adapter if protocol == "paper" else registry.default_adapter
+        if adapter is None:
+            _fail(ControlAgentError(f"the registry has no shipped {protocol}-protocol adapter; name one with --adapter"))
+            return
     plan: list[tuple[str, RunConfig]] = []
+    loop = dict(max_iter=max_iter, compact=True, protocol=protocol)
     if not skip_base:
-        plan.append(("base", RunConfig("controlagent", "llamacpp", model, "none", max_iter=max_iter, compact=True)))
-    plan.append(("adapter", RunConfig("controlagent", "llamacpp", model, adapter, max_iter=max_iter, compact=True)))
-    plan += [(m, RunConfig(m)) for m in (x.strip() for x in reference.split(",")) if m]
+        plan.append(("base", RunConfig("controlagent", "llamacpp", model, "none", **loop)))
+    plan.append(("adapter", RunConfig("controlagent", "llamacpp", model, adapter, **loop)))
     try:
+        for m in (x.strip() for x in reference.split(",")):
+            if m:
+                plan.append((m, RunConfig(m, protocol=protocol if protocol in get_method(m).protocols else None)))
         task_set = load_task_set(tasks)
         for name, config in plan:
             config.check()

@@ -31,8 +31,13 @@ class FinetuneError(ControlAgentError):
 
 def run_teacher(seeds: Sequence[int], out: str | Path, *, compact: bool = True, types: Sequence[str] | None = None,
                 limit: int | None = None, n: int | None = None, workers: int = 1, perturb: float = 0.4,
-                progress: TextIO | None | bool = True) -> list[Path]:
-    """Run the expert on ``generate(seed)`` tasks, one run directory per seed under `out`.
+                progress: TextIO | None | bool = True, protocol: str = "assisted",
+                teacher: str | None = None) -> list[Path]:
+    """Run a rule teacher on ``generate(seed)`` tasks, one run directory per seed under `out`.
+
+    The teacher is ``teacher`` (a rule method: ``expert``, ``stepwise``), by default the
+    expert in the assisted protocol and ``stepwise`` in the paper protocol, whose answers
+    show arithmetic a small model can learn.
 
     The higher-order type has no generator in the paper; its training tasks come from
     :func:`controleval.higher_order.training_tasks` (random plants, never the curated 50).
@@ -65,8 +70,10 @@ def run_teacher(seeds: Sequence[int], out: str | Path, *, compact: bool = True, 
         passes = [("", 0.0)] + ([("-perturbed", perturb)] if perturb else [])
         for suffix, share in passes:
             run_dir = Path(out) / f"seed-{seed}{suffix}"
-            config = RunConfig(method="expert", compact=compact, seed=seed, perturb=share)
-            command = ["controlagent", "finetune", "teacher", "--seeds", str(seed), "--perturb", str(perturb)]
+            config = RunConfig(method=teacher or ("stepwise" if protocol == "paper" else "expert"), compact=compact,
+                               seed=seed, perturb=share, protocol=protocol)
+            command = ["controlagent", "finetune", "teacher", "--seeds", str(seed), "--perturb", str(perturb),
+                       "--protocol", protocol]
             run(task_set, config, run_dir, types=types, limit=limit, workers=workers, command=command, progress=stream)
             dirs.append(run_dir)
     return dirs

@@ -76,8 +76,19 @@ class Recipe:
 
 
 def _threads() -> int:
+    """Torch threads: ``CONTROLAGENT_TRAIN_THREADS`` when set, else the physical cores.
+
+    On a machine shared with other work, one thread is faster than two: a thread that the
+    scheduler preempts stalls its partner at every parallel region (measured: 11 s against
+    40 s per step of batch 4 on 2 busy cores).
+    """
     from controlagent.llm.runtime import physical_cores
 
+    value = os.environ.get("CONTROLAGENT_TRAIN_THREADS", "").strip()
+    if value:
+        if not value.isdigit() or int(value) < 1:
+            raise FinetuneError(f"CONTROLAGENT_TRAIN_THREADS must be a positive integer, got {value!r}")
+        return int(value)
     return max(1, physical_cores())
 
 
@@ -161,6 +172,25 @@ def _collate(items: list[dict[str, list[int]]], pad: int) -> dict[str, Any]:
         labels[row, :n] = torch.tensor(item["labels"])
         mask[row, :n] = 1
     return {"input_ids": ids, "labels": labels, "attention_mask": mask}
+
+
+def answer_loss(model: Any, batch: dict[str, Any]) -> Any:
+    """Mean cross-entropy over the answer tokens, with logits computed only where needed.
+
+    The vocabulary projection of every prompt position is a fifth of the forward pass of
+    a 135M model and feeds no loss term, so only the trailing positions from the first
+    answer token on are projected (``logits_to_keep``); the value equals the full loss.
+    """
+    import torch.nn.functional as F
+
+    labels = batch["labels"]
+    width = labels.shape[1]
+    first = max(1, int((labels != -100).int().argmax(dim=1).min()))
+    keep = width - first + 1
+    out = model(input_ids=batch["input_ids"], attention_mask=batch["attention_mask"], logits_to_keep=keep)
+    logits = out.logits[:, :-1]
+    target = labels[:, width - keep + 1:]
+    return F.cross_entropy(logits.reshape(-1, logits.shape[-1]).float(), target.reshape(-1), ignore_index=-100)
 
 
 def _meta(recipe: Recipe, resolved: Any, model: Any, step: int, losses: list[float],
@@ -264,7 +294,7 @@ def train(recipe: Recipe, *, resume: bool = False, progress: TextIO | None | boo
         batches = _batches(lengths, recipe.batch_size, recipe.seed, epoch)
         batch_ids = batches[(offset * world + rank) % len(batches)]  # each process its own batch
         batch = {k: v.to(device) for k, v in _collate([data[i] for i in batch_ids], pad).items()}
-        loss = model(**batch).loss
+        loss = answer_loss(model, batch)
         if acc:
             acc.backward(loss)
         else:

@@ -12,6 +12,7 @@ from controlagent.agents.proposers import ExpertProposer
 from controlagent.agents.specs import AGENTS
 from controlagent.agents.table import design_table, label, render_table
 from controlagent.analysis import evaluate
+from controlagent.errors import ControlAgentError
 from controlagent.loopshape import loop_shaping
 from controlagent.memory import Attempt, DesignMemory, brief_attempt
 from controlagent.plant import parse_plant
@@ -79,7 +80,7 @@ def test_table_in_prompts_full_and_compact_and_switch() -> None:
     assert "Python options:\nA [" in compact and "omega_L=" not in compact
     assert "Need: stable, PM >= 71.54 deg, Ts in [0.005, 3.726] s, sse <= 0.0001" in compact
     assert len(compact) < len(full) / 1.5
-    off = build_messages(spec, DEMO, REQ, mem, LoopOptions(table=False))[1]["content"]
+    off = build_messages(spec, DEMO, REQ, mem, LoopOptions(protocol="paper"))[1]["content"]
     assert "candidate designs" not in off and "A: [" not in off
     coeffs = build_messages(spec, DEMO, REQ, mem, LoopOptions(python_agent=False))[1]["content"]
     assert "candidate designs" not in coeffs  # the table's knobs mean nothing without the Python agent
@@ -116,7 +117,7 @@ def test_expert_names_its_row_and_perturbed_starts_are_marked(tmp_path) -> None:
     rows, pick = design_table(1, DEMO, REQ, [])
     assert a.parsed == {"design": f"Row {label(pick)}: {rows[pick].rule}.", "parameter": rows[pick].parameter}
     assert a.teach
-    full = ExpertProposer().propose([], spec.schema(), ctx, LoopOptions(table=False))
+    full = ExpertProposer().propose([], spec.schema(), ctx, LoopOptions(protocol="paper"))
     assert full.parsed["parameter"] == rows[pick].parameter and "Aiming at Ts" in full.parsed["design"]
     bad = ExpertProposer(perturb=1.0, seed=3).propose([], spec.schema(), ctx, LoopOptions())
     again = ExpertProposer(perturb=1.0, seed=3).propose([], spec.schema(), ctx, LoopOptions())
@@ -146,9 +147,15 @@ def test_dataset_skips_answers_marked_not_to_teach(tmp_path) -> None:
     assert "Tried:\n#1" in examples[0].messages[1]["content"]
 
 
-def test_no_table_method_is_the_ablation() -> None:
-    from controleval.methods import METHODS, MethodError, RunConfig
+def test_the_paper_protocol_drops_the_table_and_rule_methods_need_it() -> None:
+    from controleval.methods import MethodError, RunConfig
 
-    assert METHODS["no-table"].switches == LoopOptions(table=False)
+    assert not LoopOptions(protocol="paper").table and LoopOptions().table
+    assert not LoopOptions(python_agent=False).table
+    assert RunConfig("controlagent").run_protocol == "assisted" and RunConfig("hand-rule").run_protocol == "paper"
+    with pytest.raises(MethodError, match="only in the paper protocol"):
+        RunConfig("stepwise", protocol="assisted").check()
+    with pytest.raises(ControlAgentError, match="unknown protocol"):
+        RunConfig("expert", protocol="papers").check()
     with pytest.raises(MethodError, match="teacher option"):
         RunConfig("controlagent", perturb=0.5).check()

@@ -20,15 +20,27 @@ from controlagent.agents.table import Candidate, design_table, render_table
 from controlagent.analysis import evaluate
 from controlagent.errors import ControlAgentError
 from controlagent.loopshape import Controller, loop_shaping
-from controlagent.memory import Attempt, DesignMemory, best_attempt
+from controlagent.memory import Attempt, DesignMemory, best_attempt, number, round_to
 from controlagent.plant import Plant
 from controlagent.requirements import Requirements, assess
 from controlagent.trace import TraceWriter
 
 
+#: The two experiments the loop runs (docs/protocols.md): ``paper``, the model writes every
+#: number and Python only measures; ``assisted``, Python's design table is in every prompt.
+PROTOCOLS: tuple[str, ...] = ("paper", "assisted")
+
+
+def check_protocol(name: str) -> str:
+    """``name`` when it is a protocol, else a :class:`ControlAgentError` naming both."""
+    if name not in PROTOCOLS:
+        raise ControlAgentError(f"unknown protocol {name!r}; choose one of {', '.join(PROTOCOLS)}")
+    return name
+
+
 @dataclass(frozen=True)
 class LoopOptions:
-    """Budget, sampling, the paper's ablation switches and the design table (``table``)."""
+    """Budget, sampling, the paper's ablation switches and the protocol (see :data:`PROTOCOLS`)."""
 
     max_iter: int | None = None
     iterate: bool = True
@@ -36,10 +48,18 @@ class LoopOptions:
     python_agent: bool = True
     feedback: bool = True
     compact: bool = False
-    table: bool = True
+    protocol: str = "assisted"
     temperature: float | None = None
     seed: int | None = None
     max_tokens: int | None = None
+
+    def __post_init__(self) -> None:
+        check_protocol(self.protocol)
+
+    @property
+    def table(self) -> bool:
+        """Whether the prompt carries Python's design table (the assisted protocol)."""
+        return self.protocol == "assisted" and self.python_agent
 
 
 @dataclass(frozen=True)
@@ -110,14 +130,46 @@ class DesignResult:
 def current_table(spec: AgentSpec, plant: Plant, req: Requirements, memory: DesignMemory,
                   options: LoopOptions) -> tuple[list[Candidate], int] | None:
     """This iteration's design table (rows, the expert's row), or None when the prompt carries none."""
-    if not (options.table and options.python_agent):
+    if not options.table:
         return None
     return design_table(spec.number, plant, req, memory.attempts)
+
+
+def poles_line(plant: Plant) -> str:
+    """The plant's poles, two significant digits, conjugate pairs once: ``-1±4.9j, -2``."""
+    out = []
+    for p in sorted(plant.poles, key=lambda z: (z.real, -abs(z.imag))):
+        if p.imag < -1e-12 * max(abs(p), 1.0):
+            continue
+        re = number(round_to(float(p.real), 2)) if abs(p.real) > 1e-12 * max(abs(p), 1.0) else "0"
+        out.append(f"{re}±{number(round_to(float(p.imag), 2))}j" if p.imag > 1e-12 * max(abs(p), 1.0) else re)
+    return ", ".join(out) or "none"
+
+
+def _paper_compact(spec: AgentSpec, plant: Plant, req: Requirements, memory: DesignMemory,
+                   options: LoopOptions) -> list[dict[str, str]]:
+    """The short paper-protocol chat the local specialist reads (docs/protocols.md)."""
+    lines = memory.render(paper=(req, plant.is_stable))
+    mem = templates.load("compact/memory_header.txt") + "\n" + "\n".join(lines) if lines else \
+        templates.load("compact/memory_empty.txt")
+    fb = ""
+    last = memory.attempts[-1] if memory.attempts else None
+    if options.feedback and last is not None and not last.success:
+        sentences = last.error or "" if last.performance is None else last.assessment.brief()
+        fb = templates.load("compact/feedback_header.txt") + " " + sentences + "\n"
+    system = templates.load(f"compact/{spec.instruction}") if options.instruction else \
+        "You are a control engineer tuning a feedback controller."
+    fmt = templates.render("paper/response_format.txt", names=", ".join(f"<{n}>" for n in spec.knob_names))
+    user = templates.render("paper/design_user.txt", plant=str(plant), poles=poles_line(plant),
+                            requirements=req.brief(), memory=mem, feedback=fb, format=fmt)
+    return [{"role": "system", "content": system}, {"role": "user", "content": user}]
 
 
 def build_messages(spec: AgentSpec, plant: Plant, req: Requirements, memory: DesignMemory,
                    options: LoopOptions, table: tuple[list[Candidate], int] | None = None) -> list[dict[str, str]]:
     """The exact chat an agent sends at this iteration (``table``: :func:`current_table`, when already built)."""
+    if options.protocol == "paper" and options.compact and options.python_agent:
+        return _paper_compact(spec, plant, req, memory, options)
     if options.instruction:
         system = templates.load(("compact/" if options.compact else "") + spec.instruction)
     else:

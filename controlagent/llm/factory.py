@@ -116,3 +116,25 @@ def make_backend(
         backend=backend, model=model, adapter=adapter, base_url=base_url, api_key_env=api_key_env, **options
     )
     return _constructor(merged.backend)(merged, trace)
+
+
+def protocol_adapter(backend: str | None, model: str | None, adapter: str | None, protocol: str) -> str | None:
+    """The ``--adapter`` a design passes to its backend in ``protocol``.
+
+    As given when given; on the embedded llama.cpp backend in the paper protocol, the
+    registry's paper specialist for that model, or ``"none"`` (the assisted agent was
+    trained on prompts with the design table and is never used without it).
+    """
+    if adapter is not None or protocol != "paper":
+        return adapter
+    from controlagent.models import chosen_adapter, load_registry
+
+    cfg = load_config().with_overrides(backend=backend, model=model)
+    if cfg.backend != "llamacpp":
+        return adapter
+    registry = load_registry()
+    name = cfg.model or registry.default
+    if name not in registry.entries:
+        return "none"  # a model given by path has no registered specialist
+    found = chosen_adapter(None, name, registry, "paper")
+    return str(found) if found is not None else "none"

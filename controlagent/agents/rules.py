@@ -1,0 +1,176 @@
+"""Two rule proposers for the paper protocol, whose every number a small model can work out.
+
+* :func:`stepwise` is the teacher of the paper-protocol specialist. Its answers are made
+  of steps a 135M model can learn digit by digit, each written out in its ``design``
+  text before the knobs: a first crossover ``12/Ts_max`` (``Ts_max`` to one digit), then doubling or halving
+  ``omega_L`` until a slow and a fast design bracket the window, then the middle of the
+  bracket; a short phase margin doubles the lead (then the PI shape); a stable plant
+  that went unstable twice gets pure integral action. Numbers carry two significant
+  digits.
+* :func:`hand_rule` is the floor a model must clear: ``omega_L = 4/Ts`` for a settling
+  time in the middle of the window, ``beta_b = 3`` (and ``beta_l = 3``), double
+  ``beta_b`` (``beta_l`` on the lead agents) when the phase margin is short, rescale ``omega_L`` by the measured-to-
+  wanted settling-time ratio, every number rounded to one significant digit.
+
+Both read only what the paper protocol's prompt shows (the plant, the requirements, the
+measured memory); they are pure functions of it. See ``docs/protocols.md``.
+
+>>> from controlagent.plant import parse_plant
+>>> from controlagent.requirements import Requirements
+>>> stepwise(1, parse_plant("5/(s+2)"), Requirements(60, 0.5, 3.0), []).design
+'start: 12/3 = 4; beta_b 3'
+>>> hand_rule(1, parse_plant("5/(s+2)"), Requirements(60, 0.5, 3.0), []).parameter
+[2.0, 3.0]
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Any, Sequence
+
+from controlagent.agents.expert import Proposal
+from controlagent.loopshape import LEAD_AGENTS
+from controlagent.memory import number, round_to
+from controlagent.plant import Plant
+from controlagent.requirements import Requirements
+
+__all__ = ["hand_rule", "number", "round_to", "stepwise", "verdict"]
+
+OMEGA_MAX = 1e4
+FIRST = 12.0  # omega_L = FIRST / Ts_max: a settling time near a third of the upper limit
+LEAD_DOUBLE_UP_TO = 10.0  # the lead doubles while below this, then the PI shape does
+BETA_B_DOUBLE_UP_TO = 30.0
+BACK_OFF = 0.7  # omega_L factor when the phase margin is short and the shape is spent
+
+
+def verdict(perf: Any, req: Requirements, plant: Plant) -> int:
+    """Which way ``omega_L`` must move for the settling time: +1 up, -1 down, 0 not at all.
+
+    An unstable loop counts as too fast around a stable plant and too slow around an
+    unstable one (its crossover must climb above the unstable pole).
+    """
+    ts = perf.settling_time if perf.stable else None
+    if ts is None or not math.isfinite(ts):
+        return -1 if plant.is_stable else 1
+    return 1 if ts > req.settling_time_max else (-1 if ts < req.settling_time_min else 0)
+
+
+def _measured(history: Sequence[Any]) -> list[tuple[list[float], Any]]:
+    return [(list(a.parameter), a.performance) for a in history
+            if getattr(a, "performance", None) is not None and getattr(a, "parameter", None)]
+
+
+def _start(agent: int, req: Requirements, again: bool) -> Proposal:
+    hi = round_to(req.settling_time_max, 1)
+    w = min(round_to(FIRST / hi, 2), OMEGA_MAX)
+    lead = agent in LEAD_AGENTS
+    shape = "beta_b 3, beta_l 3" if lead else "beta_b 3"
+    text = f"{'start again' if again else 'start'}: 12/{number(hi)} = {number(w)}; {shape}"
+    return Proposal(text, [w, 3.0] + ([3.0] if lead else []))
+
+
+def _unstable_run(history: Sequence[Any]) -> int:
+    n = 0
+    for a in reversed(history):
+        perf = getattr(a, "performance", None)
+        if perf is None or perf.stable:
+            break
+        n += 1
+    return n
+
+
+def _middle(a: float, b: float) -> tuple[float, str]:
+    """The middle of a bracket, the sum written out first."""
+    total = round_to(a + b, 3)
+    m = round_to(total / 2, 2)
+    return m, f"between {number(a)} and {number(b)}: {number(a)}+{number(b)} = {number(total)}; /2 = {number(m)}"
+
+
+def _bandwidth(w: float, move: int, plant: Plant, req: Requirements, pts: list[tuple[list[float], Any]],
+               why: str) -> tuple[float, str]:
+    """Double or halve ``omega_L``, or take the middle once designs on both sides exist."""
+    dirs = [(p[0], verdict(perf, req, plant)) for p, perf in pts]
+    if move > 0:
+        above = [x for x, d in dirs if d < 0 and x > w]
+        below = [x for x, d in dirs if d > 0 and above and x < min(above)]
+        if above and below:
+            a, b = max(below), min(above)
+            return _middle(a, b)
+        m = min(round_to(2 * w, 2), OMEGA_MAX)
+        return m, f"{why}: 2*{number(w)} = {number(m)}"
+    below = [x for x, d in dirs if d > 0 and x < w]
+    above = [x for x, d in dirs if d < 0 and below and x > max(below)]
+    if above and below:
+        return _middle(max(below), min(above))
+    m = round_to(w / 2, 2)
+    return m, f"{why}: {number(w)}/2 = {number(m)}"
+
+
+def stepwise(agent: int, plant: Plant, req: Requirements, history: Sequence[Any]) -> Proposal:
+    """The paper-protocol teacher's next design; its ``design`` text shows every step.
+
+    Parameters
+    ----------
+    agent : int
+        Task-specific agent 1-6 (``[omega_L, beta_b]`` for 1, 2, 5; a third knob
+        ``beta_l`` for 3, 4, 6).
+    plant, req : Plant, Requirements
+    history : sequence of Attempt
+        Earlier iterations, oldest first.
+
+    Returns
+    -------
+    Proposal
+        The steps (``"slow: 2*2.3 = 4.6"``) and the knobs, two significant digits each.
+    """
+    lead = agent in LEAD_AGENTS
+    pts = _measured(history)
+    last = history[-1] if history else None
+    if last is None or getattr(last, "performance", None) is None or not pts:
+        return _start(agent, req, again=last is not None)
+    knobs, perf = pts[-1]
+    knobs = knobs[:3 if lead else 2]
+    steps: list[str] = []
+    if plant.is_stable and _unstable_run(history) >= 2 and (knobs[1] > 0 or (lead and knobs[2] > 1)):
+        knobs[1:] = [0.0] + ([1.0] if lead else [])
+        return Proposal("unstable twice: pure integral, " + ("beta_b 0, beta_l 1" if lead else "beta_b 0"), knobs)
+    move = verdict(perf, req, plant)
+    if perf.stable and perf.phase_margin < req.phase_margin_min:
+        if lead and knobs[2] < LEAD_DOUBLE_UP_TO:
+            knobs[2] = round_to(2 * knobs[2], 2)
+            steps.append(f"PM short: beta_l 2*{number(pts[-1][0][2])} = {number(knobs[2])}")
+        elif 0 < knobs[1] < BETA_B_DOUBLE_UP_TO:
+            knobs[1] = round_to(2 * knobs[1], 2)
+            steps.append(f"PM short: beta_b 2*{number(pts[-1][0][1])} = {number(knobs[1])}")
+        elif plant.is_stable and move == 0:
+            w = round_to(BACK_OFF * knobs[0], 2)
+            steps.append(f"PM short: 0.7*{number(knobs[0])} = {number(w)}")
+            knobs[0] = w
+    if move != 0:
+        why = ("unstable" if not perf.stable else "slow" if move > 0 else "fast")
+        knobs[0], text = _bandwidth(knobs[0], move, plant, req, pts, why)
+        steps.append(text)
+    if not steps:
+        steps.append("keep")
+    return Proposal("; ".join(steps), knobs)
+
+
+def hand_rule(agent: int, plant: Plant, req: Requirements, history: Sequence[Any]) -> Proposal:
+    """The crude floor: one significant digit, a fixed shape, ratio rescaling."""
+    lead = agent in LEAD_AGENTS
+    aim = round_to((req.settling_time_min + req.settling_time_max) / 2, 1)
+    start = [min(round_to(4 / aim, 1), OMEGA_MAX), 3.0] + ([3.0] if lead else [])
+    pts = _measured(history)
+    if not pts or getattr(history[-1], "performance", None) is None:
+        return Proposal(f"omega_L = 4/{number(aim)}; beta_b 3", start)
+    knobs, perf = pts[-1]
+    knobs = list(knobs)
+    if not perf.stable or perf.settling_time is None:
+        knobs[0] = round_to(knobs[0] * (0.5 if plant.is_stable else 2.0), 1)
+        return Proposal("unstable: halve omega_L" if plant.is_stable else "unstable: double omega_L", knobs)
+    if perf.phase_margin < req.phase_margin_min:
+        i = 2 if lead else 1  # the lead agents double their lead, the others the PI shape
+        knobs[i] = round_to(min(knobs[i] * 2, 100.0), 1)
+    if verdict(perf, req, plant) != 0:
+        knobs[0] = min(round_to(knobs[0] * perf.settling_time / aim, 1), OMEGA_MAX)
+    return Proposal("rescale omega_L by measured/wanted Ts", knobs)
