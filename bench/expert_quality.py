@@ -3,11 +3,16 @@
 For each seed it generates the nine parametric task types, runs the expert's
 propose -> loop_shaping -> evaluate -> assess iteration up to the paper's budget per
 agent, and prints per type: success rate, mean iterations of successful runs, and how
-often a successful design also meets the task's gain-margin minimum.
+often a successful design also meets the task's gain-margin minimum. ``--higher-order``
+adds the 50 curated higher-order tasks (``controleval/data/higher_order_data.json``).
 
-Run: ``python bench/expert_quality.py [--seeds 0 1 2] [--types first_order_unstable ...]
-[--show-failures] [--write DIR]``. ``--write`` saves the first seed's tasks with the
-knobs of each successful design as its witness.
+The expert runs in the paper protocol, without Python's design table
+(``LoopOptions(table=False)``: the expert's own ``propose`` answers); ``--table`` runs
+it through the table instead (its pick row, the same design).
+
+Run: ``python bench/expert_quality.py [--seeds 0 1 2] [--higher-order] [--types
+first_order_unstable ...] [--show-failures] [--write DIR]``. ``--write`` saves the first
+seed's tasks with the knobs of each successful design as its witness.
 """
 
 from __future__ import annotations
@@ -28,20 +33,24 @@ from controlagent.memory import Attempt  # noqa: E402
 from controlagent.plant import Plant  # noqa: E402
 from controlagent.requirements import Requirements  # noqa: E402
 from controleval.generate import generate  # noqa: E402
-from controleval.tasks import Task, save_tasks  # noqa: E402
+from controleval.tasks import Task, load_task_file, save_tasks  # noqa: E402
+
+
+HIGHER_ORDER = Path(__file__).resolve().parents[1] / "controleval" / "data" / "higher_order_data.json"
 
 
 def run_expert(task: Task | tuple[Plant, Requirements], budget: int | None = None,
-               gain_margin: bool = False) -> tuple[bool, int, list[Attempt]]:
+               gain_margin: bool = False, table: bool = False) -> tuple[bool, int, list[Attempt]]:
     """Run the expert through the agent loop until the requirements hold or the budget
     (the agent's own when None) is spent. A :class:`Task` is judged on its main
-    requirements, plus its gain-margin minimum when ``gain_margin`` is set."""
+    requirements, plus its gain-margin minimum when ``gain_margin`` is set. Without
+    ``table`` this is the paper protocol (no design table in the loop)."""
     if isinstance(task, Task):
         plant = task.plant
         req = task.requirements_with_gain_margin() if gain_margin else task.requirements
     else:
         plant, req = task
-    result = run_design(plant, req, ExpertProposer(), options=LoopOptions(max_iter=budget))
+    result = run_design(plant, req, ExpertProposer(), options=LoopOptions(max_iter=budget, table=table))
     return result.success, result.iterations, result.attempts
 
 
@@ -68,6 +77,8 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--n", type=int, default=50, help="tasks per type")
     ap.add_argument("--show-failures", action="store_true")
     ap.add_argument("--gain-margin", action="store_true", help="also require each task's gain_margin_min")
+    ap.add_argument("--higher-order", action="store_true", help="also run the 50 curated higher-order tasks")
+    ap.add_argument("--table", action="store_true", help="run through the design table (default: paper protocol)")
     ap.add_argument("--write", default=None, help="save the first seed's tasks with witnesses here")
     args = ap.parse_args(argv)
     start = time.perf_counter()
@@ -75,12 +86,14 @@ def main(argv: list[str] | None = None) -> None:
     first_seed_tasks: dict[str, list[Task]] = {}
     for seed in args.seeds:
         tasks = generate(seed, args.n)
+        if args.higher_order and seed == args.seeds[-1]:
+            tasks["higher_order"] = load_task_file(HIGHER_ORDER, "higher_order")
         for ttype, items in tasks.items():
             if args.types and ttype not in args.types:
                 continue
             done = []
             for t in items:
-                ok, k, att = run_expert(t, gain_margin=args.gain_margin)
+                ok, k, att = run_expert(t, gain_margin=args.gain_margin, table=args.table)
                 per_type.setdefault(ttype, []).append((t, ok, k, att))
                 done.append(dataclasses.replace(t, witness=tuple(att[-1].parameter)) if ok else t)
                 if not ok and args.show_failures:
@@ -93,7 +106,9 @@ def main(argv: list[str] | None = None) -> None:
         print(_row(ttype, runs))
     every = [r for runs in per_type.values() for r in runs]
     print(_row("overall", every))
-    print(f"seeds {args.seeds}, {len(every)} runs, wall {wall:.1f} s")
+    extra = " + curated higher-order" if args.higher_order else ""
+    print(f"seeds {args.seeds}{extra}, {'table' if args.table else 'paper protocol (no table)'}, "
+          f"{len(every)} runs, wall {wall:.1f} s")
     if args.write:
         for path in save_tasks(first_seed_tasks, args.write):
             print(path)
