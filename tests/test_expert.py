@@ -174,3 +174,70 @@ def test_success_rate_on_a_generated_sample():
         for task, (_, k, attempts) in zip(items, results[t]):
             for i in range(k):
                 check_bounds(task.agent, propose(task.agent, task.plant, task.requirements, attempts[:i]))
+
+
+# --------------------------------------------------------------------------- issue 10 item 3
+
+from pathlib import Path
+
+from controlagent.agents.expert import candidates
+from controleval.tasks import load_task_file
+
+HIGHER_ORDER = load_task_file(Path(__file__).resolve().parents[1] / "controleval" / "data" / "higher_order_data.json",
+                              "higher_order")
+
+
+def run_paper(task, budget=None):
+    """The paper protocol: the expert's own propose, no design table in the loop."""
+    result = run_design(task.plant, task.requirements, ExpertProposer(),
+                        options=LoopOptions(max_iter=budget, table=False))
+    return result.success, result.iterations, result.attempts
+
+
+def test_out_of_reach_settling_time_never_lowers_omega_and_says_so():
+    plant = parse_plant("5/(s+2)")
+    req = Requirements(89.9, 0.005, 0.01, 1e-4)  # PM 89.9 caps omega_L near 240: Ts >= 0.016 s
+    ok, k, attempts = run_expert((plant, req), 6)
+    assert not ok and k == 6
+    omegas = [a.parameter[0] for a in attempts]
+    for a, b, att in zip(omegas, omegas[1:], attempts):
+        assert att.performance.settling_time > req.settling_time_max
+        assert b >= a, omegas
+    assert omegas[-1] > omegas[0]  # it did push the bandwidth past the padded range
+    assert all(a.performance.phase_margin >= 89.9 for a in attempts)
+    assert "out of reach" in propose(1, plant, req, attempts).design
+
+
+@pytest.mark.parametrize("task_id", [28, 40])
+def test_curated_higher_order_tasks_the_first_split_could_not_settle(task_id):
+    task = next(t for t in HIGHER_ORDER if t.id == task_id)
+    ok, k, attempts = run_paper(task)
+    assert ok, [a.parameter for a in attempts]
+    # the last design is the second split: PI zero up at the crossover, the phase from the lead
+    assert attempts[-1].parameter[1] < 3.16 and attempts[-1].parameter[2] > 1.0
+    for i in range(k):
+        rows, pick = candidates(task.agent, task.plant, task.requirements, attempts[:i])
+        assert rows[pick].parameter == propose(task.agent, task.plant, task.requirements, attempts[:i]).parameter
+    switch = next(propose(task.agent, task.plant, task.requirements, attempts[:i]).design for i in range(k)
+                  if "PI zero on the crossover" in propose(task.agent, task.plant, task.requirements, attempts[:i]).design)
+    assert "cannot settle in time" in switch and len(switch) <= MAX_DESIGN_CHARS
+
+
+def test_fresh_seed_sample_per_type():
+    tasks = generate(7, 4)
+    for t, items in tasks.items():
+        assert all(run_paper(task)[0] for task in items), t
+
+
+@pytest.mark.slow
+def test_curated_higher_order_set_at_least_98_percent():
+    results = [run_paper(t)[0] for t in HIGHER_ORDER]
+    assert sum(results) >= 49, [t.id for t, ok in zip(HIGHER_ORDER, results) if not ok]
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("seed", [7, 8])
+def test_fresh_seed_every_type_at_least_98_percent(seed):
+    for t, items in generate(seed).items():
+        ok = [run_paper(task)[0] for task in items]
+        assert sum(ok) >= 0.98 * len(ok), (t, sum(ok))

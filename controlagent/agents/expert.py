@@ -185,7 +185,7 @@ def _pole_of_first_order(plant: Plant) -> float:
     return float(plant.den[1] / plant.den[0])
 
 
-def shape_at(f: _Facts, w: float, pm_goal: float) -> _Shape:
+def shape_at(f: _Facts, w: float, pm_goal: float, lead_first: bool = False) -> _Shape:
     """Size beta_b (and beta_l) for crossover ``w`` so the phase margin reaches ``pm_goal``.
 
     A stable first-order plant under agents 1 and 5 gets its pole cancelled by the PI
@@ -194,9 +194,10 @@ def shape_at(f: _Facts, w: float, pm_goal: float) -> _Shape:
     then a lower PI zero (``beta_b`` up to 30), then more lead, then the PI zero as low as
     the bounds allow. Around an unstable pole a controller zero (``w/beta_b``,
     ``w/beta_l``) below the pole leaves a slow closed-loop pole next to it, so such a
-    shape counts as hard even when the phase works out.
+    shape counts as hard even when the phase works out. ``lead_first`` sizes the second
+    split instead (:func:`_lead_first_shape`).
     """
-    shape = _phase_shape(f, w, pm_goal)
+    shape = _lead_first_shape(f, w, pm_goal) if lead_first and f.lead else _phase_shape(f, w, pm_goal)
     if f.w_unstable > 0 and shape.feasible:
         zeros = [w / shape.beta_b] if shape.beta_b > 0 else []
         if shape.beta_l is not None and shape.beta_l > 1.0:
@@ -206,6 +207,33 @@ def shape_at(f: _Facts, w: float, pm_goal: float) -> _Shape:
         if effort > shape.effort:
             return replace(shape, effort=effort)
     return shape
+
+
+LEAD_FIRST_BB = 1.0  # the second split: PI zero on the crossover (-45 deg), the lead does the rest
+LEAD_FIRST = "PI zero on the crossover, the lead for the rest"
+
+
+def _lead_first_shape(f: _Facts, w: float, pm_goal: float) -> _Shape:
+    """The second split of the phase, for when the first one cannot settle in time.
+
+    The PI zero sits on the crossover (``beta_b = 1``, -45 deg), so no slow PI tail is
+    left below it, and the lead supplies the rest; once the lead is at its bound the PI
+    zero moves down again. With an integrator in the plant the strong lead's zero far
+    below the crossover leaves the loop PD-like, which settles where the first split rings.
+    """
+    mg = plant_phase_margin(f.plant, w)
+    psi = pm_goal - mg
+    lead = psi - pi_phase(LEAD_FIRST_BB)
+    if lead <= 0.0:
+        return _Shape(_tan_deg(90.0 + psi) if psi > -90.0 else 0.0, 1.0, pm_goal, 1,
+                      "integral action, no lead needed")
+    if lead <= lead_phase(BETA_L_MAX):
+        return _Shape(LEAD_FIRST_BB, _tan_deg((90.0 + lead) / 2.0), pm_goal, 2, LEAD_FIRST)
+    lag = psi - lead_phase(BETA_L_MAX)
+    if lag <= pi_phase(BETA_B_MAX):
+        return _Shape(_tan_deg(90.0 + lag), BETA_L_MAX, pm_goal, 3, "all the lead, PI zero just below")
+    pm = mg + pi_phase(BETA_B_MAX) + lead_phase(BETA_L_MAX)
+    return _Shape(BETA_B_MAX, BETA_L_MAX, pm, 5, "all the phase the structure has")
 
 
 def _phase_shape(f: _Facts, w: float, pm_goal: float) -> _Shape:
@@ -286,7 +314,7 @@ class _Range:
     reachable: bool
 
 
-def feasible_range(f: _Facts, pm_goal: float) -> _Range:
+def feasible_range(f: _Facts, pm_goal: float, lead_first: bool = False) -> _Range:
     """The first wide band of crossovers where :func:`shape_at` reaches the goal.
 
     When ``pm_goal`` is out of reach everywhere the goal is relaxed toward the bare
@@ -297,12 +325,12 @@ def feasible_range(f: _Facts, pm_goal: float) -> _Range:
     for goal in (pm_goal, pmin + 1.0, pmin + 0.2):
         if goal > pm_goal:
             continue
-        shapes = [shape_at(f, float(w), goal) for w in grid]
+        shapes = [shape_at(f, float(w), goal, lead_first) for w in grid]
         run = _first_band(grid, [s.feasible for s in shapes])
         if run is not None:
-            easy = _first_band(grid, [s.effort <= 1 for s in shapes])
+            easy = _first_band(grid, [s.effort <= (2 if lead_first else 1) for s in shapes])
             return _Range(run[0], run[1], easy[0] if easy else run[0], goal, True)
-    best = float(max(grid, key=lambda w: shape_at(f, float(w), pm_goal).pm_expected))
+    best = float(max(grid, key=lambda w: shape_at(f, float(w), pm_goal, lead_first).pm_expected))
     return _Range(best, best, best, pm_goal, False)
 
 
@@ -589,24 +617,92 @@ class _Option:
     w: float
     shape: _Shape
     rule: str
+    stuck: bool = False  # no new design in the direction the readings ask for
 
 
-def _options(f: _Facts, history: Sequence[Any]) -> tuple[list[_Option], list[_Point], _Range, float]:
-    """Every rule's design for this iteration (the expert's pick first), and what they rest on."""
+@dataclass(frozen=True)
+class _Plan:
+    """What this iteration's options rest on."""
+
+    pts: list[_Point]  # every reading
+    rng: _Range
+    pad: float
+    stall: tuple[_Point, _Point] | None  # the readings that showed the first split cannot settle
+
+
+def _is_lead_first(parameter: Sequence[float]) -> bool:
+    """Knobs of the second split: a lead with the PI zero above the first split's lowest."""
+    return (len(parameter) == 3 and parameter[2] > 1.0 and parameter[1] < BETA_B_START * 0.999
+            or len(parameter) == 3 and parameter[2] >= BETA_L_MAX * 0.999 and parameter[1] < BETA_B_EASY * 0.999)
+
+
+STALL_AFTER = 8  # readings before the first split is given up (every task it solves takes <= 7)
+
+
+def _inverted(pts: list[_Point]) -> tuple[_Point, _Point] | None:
+    """Two readings on the same side of the window where the higher crossover settled slower.
+
+    Then Ts does not fall with omega_L here (the PI zero and the lead move with it), and
+    a move against the usual way is backed by a measurement.
+    """
+    for a in pts:
+        for b in pts:
+            if (a.direction != 0 and b.direction == a.direction and a.ts is not None and b.ts is not None
+                    and b.w > 1.05 * a.w and b.ts >= a.ts):
+                return a, b
+    return None
+
+
+def _stall(f: _Facts, pts: list[_Point]) -> tuple[_Point, _Point] | None:
+    """Two readings showing that more bandwidth does not settle this loop faster.
+
+    After ``STALL_AFTER`` readings without success, a slow reading and one at a higher
+    crossover that came out slower still: the first split's tail (a low PI zero) or its
+    ringing grows with the bandwidth, so the bandwidth search alone cannot meet the
+    window. Only for the lead agents.
+    """
+    if not f.lead or len(pts) < STALL_AFTER:
+        return None
+    for a in pts:
+        if a.direction <= 0 or a.ts is None:
+            continue
+        for b in pts:
+            if b.w > 1.05 * a.w and b.ts is not None and b.direction > 0 and b.ts >= a.ts:
+                return a, b
+    return None
+
+
+def _options(f: _Facts, history: Sequence[Any]) -> tuple[list[_Option], _Plan]:
+    """Every rule's design for this iteration (the expert's pick first), and what they rest on.
+
+    Once two readings show the first split stalls (:func:`_stall`), the bandwidth search
+    starts again with the second split, on the readings made with it.
+    """
     pts = [p for p in (_read(f, a) for a in history) if p is not None]
     pad = _pm_pad(f, history) if pts else PM_PAD
-    rng = feasible_range(f, f.req.phase_margin_min + pad)
-    rules = _next_omegas(f, pts) if pts else _first_omegas(f, rng)
+    valid = [a for a in history if _read(f, a) is not None]
+    stall = _stall(f, pts)
+    lead_first = stall is not None
+    if lead_first:
+        own = [p for p, a in zip(pts, valid) if _is_lead_first(list(a.parameter))]
+    else:
+        own = pts
+    rng = feasible_range(f, f.req.phase_margin_min + pad, lead_first)
+    rules = _next_omegas(f, own) if own else _first_omegas(f, rng)
     tried = [list(getattr(a, "parameter", []) or []) for a in history]
     out = []
     for w0, rule in rules:
-        w = _off_axis(f.plant, _avoid_zones(f, _clamp(w0, rng), pts))
-        shape = shape_at(f, w, rng.pm_goal)
+        w = _clamp(w0, rng) if lead_first else _avoid_zones(f, _clamp(w0, rng), own)
+        w = _off_axis(f.plant, w)
+        shape = shape_at(f, w, rng.pm_goal, lead_first)
+        stuck = False
         if pts and _knobs(shape, w) in tried:
-            w, shape = _fresh(f, w, rng, tried, pts[-1].direction)
-            rule = "a bandwidth not tried yet"
-        out.append(_Option(w0, w, shape, rule))
-    return out, pts, rng, pad
+            last = (own or pts)[-1]
+            way = last.direction if last.ts is not None else 0  # an unstable loop's way is a guess
+            w, shape, stuck = _fresh(f, w, rng, tried, way, own or pts, lead_first)
+            rule = "the fastest design that keeps the phase margin" if stuck else "a bandwidth not tried yet"
+        out.append(_Option(w0, w, shape, rule, stuck))
+    return out, _Plan(pts, rng, pad, stall)
 
 
 def candidates(agent: int, plant: Plant, req: Requirements, history: Sequence[Any]) -> tuple[list[Candidate], int]:
@@ -618,7 +714,7 @@ def candidates(agent: int, plant: Plant, req: Requirements, history: Sequence[An
     """
     if agent not in (1, 2, 3, 4, 5, 6):
         raise ValueError(f"agent must be 1-6, got {agent!r}")
-    options, _, _, _ = _options(_facts(agent, plant, req), history)
+    options, _ = _options(_facts(agent, plant, req), history)
     unique: dict[tuple[float, ...], Candidate] = {}
     for o in options:
         knobs = _knobs(o.shape, o.w)
@@ -640,16 +736,49 @@ def _first_text(f: _Facts, o: _Option, rng: _Range) -> str:
     return _clip_text(f"{why}; {_shape_text(f, shape, w)}.{_reach_text(f, rng, shape)}")
 
 
-def _fresh(f: _Facts, w: float, rng: _Range, tried: list[list[float]], direction: int) -> tuple[float, _Shape]:
-    """Nudge a crossover that would repeat an earlier design, staying inside the bounds."""
-    step = 1.1 if direction >= 0 else 1 / 1.1
-    for k in range(1, 13):
-        for factor in (step ** k, step ** -k):
-            cand = _clamp(w * factor, rng) if rng.reachable else min(w * factor, OMEGA_MAX)
-            shape = shape_at(f, cand, rng.pm_goal)
-            if _knobs(shape, cand) not in tried:
-                return cand, shape
-    return w, shape_at(f, w, rng.pm_goal)
+def _fresh(f: _Facts, w: float, rng: _Range, tried: list[list[float]], direction: int,
+           pts: list[_Point], lead_first: bool = False) -> tuple[float, _Shape, bool]:
+    """Nudge a crossover that would repeat an earlier design, never against the readings.
+
+    Without a lead, measured too slow (``direction > 0``) only moves up, too fast only
+    down, unless two readings showed Ts rising with omega_L (:func:`_inverted`); anything
+    else (an unstable loop, a margin, any lead loop, whose split moves with omega_L)
+    either way, the usual one first. Inside the bounds first. Where the bounds block that way, the step goes past
+    them with the phase margin aimed at the bare minimum (the pad traded for bandwidth).
+    When even that repeats a design, the farthest crossover tried that way is kept and
+    the third value says so (``stuck``): the window is out of reach of this structure.
+    """
+    ks = range(1, 13)
+    if f.lead:  # a lead loop's split moves with omega_L, so Ts need not fall as it rises
+        direction = 0 if direction > 0 else direction
+    if direction > 0 and not _inverted(pts):
+        factors = [1.1 ** k for k in ks]
+    elif direction < 0 and not _inverted(pts):
+        factors = [1.1 ** -k for k in ks]
+    else:  # no measured way to go by (or Ts rose with omega_L): either way, the usual one first
+        step = 1.1 if direction >= 0 or f.lead else 1 / 1.1
+        factors = [x for k in ks for x in (step ** k, step ** -k)]
+        direction = 0
+    for factor in factors:
+        cand = _clamp(w * factor, rng) if rng.reachable else min(w * factor, OMEGA_MAX)
+        shape = shape_at(f, cand, rng.pm_goal, lead_first)
+        if _knobs(shape, cand) not in tried:
+            return cand, shape, False
+    bare = f.req.phase_margin_min + 0.05
+    for factor in factors:
+        cand = min(w * factor, OMEGA_MAX)
+        shape = shape_at(f, cand, bare, lead_first)
+        if shape.feasible and _knobs(shape, cand) not in tried:
+            return cand, shape, False
+    if direction == 0:
+        return w, shape_at(f, w, rng.pm_goal, lead_first), False
+    same_way = [p.w for p in pts if p.direction == direction] or [w]
+    far = max(same_way) if direction > 0 else min(same_way)
+    far = max(far, w) if direction > 0 else min(far, w)
+    shape = shape_at(f, far, bare, lead_first)
+    if not shape.feasible:
+        shape = shape_at(f, far, rng.pm_goal, lead_first)
+    return far, shape, True
 
 
 def propose(agent: int, plant: Plant, req: Requirements, history: Sequence[Any]) -> Proposal:
@@ -674,7 +803,8 @@ def propose(agent: int, plant: Plant, req: Requirements, history: Sequence[Any])
     if agent not in (1, 2, 3, 4, 5, 6):
         raise ValueError(f"agent must be 1-6, got {agent!r}")
     f = _facts(agent, plant, req)
-    options, pts, rng, pad = _options(f, history)
+    options, plan = _options(f, history)
+    pts, rng, pad = plan.pts, plan.rng, plan.pad
     o = options[0]
     knobs = _knobs(o.shape, o.w)
     if not pts:
@@ -683,6 +813,19 @@ def propose(agent: int, plant: Plant, req: Requirements, history: Sequence[Any])
             text = _clip_text(f"{_observe(f, history[-1])}, so I start from the rules again. {text}")
         return Proposal(text, knobs)
     w, last_w = o.w, pts[-1].w
+    if plan.stall is not None and not any(_is_lead_first(list(a.parameter)) for a in history
+                                          if _read(f, a) is not None):
+        a, b = plan.stall
+        got = f"{_g(b.ts)} s" if b.ts is not None else "an unstable loop"
+        text = (f"{_observe(f, history[-1])}. Raising omega_L from {_g(a.w)} to {_g(b.w)} rad/s took Ts from "
+                f"{_g(a.ts)} s to {got}, so this split cannot settle in time: I put the PI zero on the crossover, "
+                f"the lead for the rest, at omega_L = {_g(w)} rad/s; {_shape_text(f, o.shape, w)}.")
+        return Proposal(_clip_text(text), knobs)
+    if o.stuck:
+        text = (f"{_observe(f, history[-1])}, so I keep omega_L at {_g(w)} rad/s: no other crossover that way keeps "
+                f"PM >= {f.req.phase_margin_min:.3g} deg, so the window is out of reach of this structure; "
+                f"{_shape_text(f, o.shape, w)}.")
+        return Proposal(_clip_text(text), knobs)
     if abs(w - last_w) <= 1e-3 * last_w:
         move = f"keep omega_L at {_g(w)} rad/s"
     else:
