@@ -16,6 +16,14 @@ plot and a step response at hand, with no LLM:
   times: a log-log secant while all readings are on one side of the window, and an
   interpolation inside the bracket once readings on both sides exist.
 * **Margins that fall short** (several crossovers, a resonance) raise the phase aimed for.
+* **A second split** for the lead agents: when eight readings have not met the window
+  and a higher crossover came out slower than a lower one (the low PI zero's tail or the
+  ringing grows with the bandwidth), the search starts again with the PI zero on the
+  crossover (``beta_b = 1``) and the lead supplying the rest.
+* **Never the wrong way.** Without a lead, a loop measured too slow only moves up and one
+  too fast only down, unless two readings showed Ts rising with ``omega_L``; past the
+  padded range the pad is traded for bandwidth, and when nothing new is left that way the
+  fastest design is kept and the text says the window is out of reach.
 
 :func:`propose` is a pure function of its inputs; the ``design`` text explains each step
 with the measured numbers, so its traces can teach a small model.
