@@ -31,17 +31,20 @@ from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
-from scipy.optimize import brentq
-from threadpoolctl import threadpool_limits
 
+from controlagent._blas import single_thread_blas
 from controlagent.loopshape import Controller
 from controlagent.plant import Plant, _trim
 
-# Tiny eigenvalue problems run several times slower with threaded OpenBLAS on some
-# machines; pin BLAS to one thread for this process only (the user's shell is untouched).
-threadpool_limits(limits=1, user_api="blas")
-
 SETTLING_BAND = 0.02
+
+
+def brentq(f: Any, a: float, b: float, **options: Any) -> float:
+    """:func:`scipy.optimize.brentq`, imported on first use: importing this module loads no
+    second BLAS library into the user's process (scipy ships its own)."""
+    from scipy.optimize import brentq as solve
+
+    return solve(f, a, b, **options)
 _INF = float("inf")
 _MAX_POINTS = 200_000
 
@@ -587,6 +590,11 @@ def evaluate(
     >>> round(perf.phase_margin, 6), round(perf.gain_crossover, 6), round(perf.settling_time, 6)
     (90.0, 2.0, 1.956012)
     """
+    with single_thread_blas():
+        return _evaluate(plant, controller, pade_order, stability_margin)
+
+
+def _evaluate(plant: Plant, controller: Controller, pade_order: int, stability_margin: float) -> Performance:
     loop = _Loop(_clean(np.convolve(plant.num, controller.num)), _clean(np.convolve(plant.den, controller.den)),
                  plant.delay)
     m = margins(loop, [controller.params.get("omega_L", 0.0)])

@@ -7,17 +7,17 @@ so `controlagent --help` starts fast.
 from __future__ import annotations
 
 import json
-import math
 import re
 from pathlib import Path
-from typing import Annotated, Any, Optional
+from typing import Annotated, Optional
 
 import typer
 
+from controlagent import cli_options as opt
 from controlagent.cli_models import models_app
+from controlagent.errors import ControlAgentError
 from controlagent.finetune.cli import finetune_app
 from controleval.cli import eval_app
-from controlagent.errors import ControlAgentError
 
 app = typer.Typer(
     help="Design and check feedback controllers with local LLM agents, offline.",
@@ -29,21 +29,18 @@ app.add_typer(eval_app, name="eval")
 app.add_typer(finetune_app, name="finetune")
 
 
-PmOption = Annotated[float, typer.Option("--pm", help="Minimum phase margin (deg).")]
-TsOption = Annotated[str, typer.Option("--ts", help="Settling-time window MIN:MAX (s).")]
-SseOption = Annotated[Optional[float], typer.Option("--sse", help="Maximum steady-state error for a unit step.")]
-GmOption = Annotated[Optional[float], typer.Option("--gm", help="Minimum gain margin (dB).")]
-OvershootOption = Annotated[Optional[float], typer.Option("--overshoot", help="Maximum overshoot (%).")]
+def _version(value: bool) -> None:
+    if value:
+        from controlagent import __version__
+
+        typer.echo(f"controlagent {__version__}")
+        raise typer.Exit()
 
 
-def parse_request(plant: str, pm: float, ts: str, sse: float | None, gm: float | None,
-                  overshoot: float | None) -> tuple[Any, Any]:
-    """Plant and requirements from the shared command-line options (raises ControlAgentError)."""
-    from controlagent.plant import parse_plant
-    from controlagent.requirements import Requirements, parse_ts_window
-
-    lo, hi = parse_ts_window(ts)
-    return parse_plant(plant), Requirements(pm, lo, hi, sse, gm, overshoot)
+@app.callback()
+def _main(version: bool = typer.Option(False, "--version", callback=_version, is_eager=True,
+                                       help="Print the version and exit.")) -> None:
+    """Design and check feedback controllers with local LLM agents, offline."""
 
 
 def fail(message: str, code: int = 2) -> None:
@@ -63,62 +60,32 @@ def parse_coeffs(text: str, name: str) -> list[float]:
         raise
 
 
-def _fmt(x: Any, unit: str = "", digits: int = 4) -> str:
-    if x is None:
-        return "-"
-    if isinstance(x, bool):
-        return "yes" if x else "no"
-    if isinstance(x, float) and math.isinf(x):
-        return "inf"
-    return f"{x:.{digits}g}{unit}"
-
-
-def render_table(perf: Any, assessment: Any) -> str:
-    """Readable metrics table: measured value, requirement, verdict."""
-    rows = [
-        ("stable", _fmt(perf.stable), "stability"),
-        ("phase margin", _fmt(perf.phase_margin, " deg"), "phase_margin"),
-        ("gain margin", _fmt(perf.gain_margin, " dB"), "gain_margin"),
-        ("gain crossover", _fmt(perf.gain_crossover, " rad/s"), None),
-        ("phase crossover", _fmt(perf.phase_crossover, " rad/s"), None),
-        ("settling time (2%)", _fmt(perf.settling_time, " s"), "settling_time"),
-        ("overshoot", _fmt(perf.overshoot, " %"), "overshoot"),
-        ("rise time (10-90%)", _fmt(perf.rise_time, " s"), None),
-        ("steady-state error", _fmt(perf.steadystate_error), "steadystate_error"),
-    ]
-    lines = [f"{'metric':<20} {'measured':>18}  {'required':<22} verdict", "-" * 72]
-    for label, value, key in rows:
-        v = assessment.verdicts.get(key) if key else None
-        req = v.required if v else ""
-        verdict = ("PASS" if v.ok else "FAIL") if v else ""
-        lines.append(f"{label:<20} {value:>18}  {req:<22} {verdict}")
-    return "\n".join(lines)
-
-
 @app.command()
 def evaluate(
     plant: Annotated[str, typer.Argument(help='Plant, e.g. "19.95/(s+0.3897)", "num=[1] den=[1 2] delay=0.1" or JSON.')],
-    pm: PmOption,
-    ts: TsOption,
+    pm: opt.Pm,
+    ts: opt.Ts,
     omega_l: Optional[float] = typer.Option(None, "--omega-l", help="Loop-shaping crossover target omega_L (rad/s)."),
     beta_b: Optional[float] = typer.Option(None, "--beta-b", help="Integral boost shape beta_b (>= 0)."),
     beta_l: Optional[float] = typer.Option(None, "--beta-l", help="Lead ratio beta_l (>= 1); adds the lead term."),
     num: Optional[str] = typer.Option(None, "--num", help="Your own controller numerator, e.g. 1,2 (instead of the knobs)."),
     den: Optional[str] = typer.Option(None, "--den", help="Your own controller denominator, e.g. 1,0."),
-    sse: SseOption = None,
-    gm: GmOption = None,
-    overshoot: OvershootOption = None,
+    sse: opt.Sse = None,
+    gm: opt.Gm = None,
+    overshoot: opt.Overshoot = None,
     pade_order: int = typer.Option(5, "--pade-order", min=1, max=12, help="Padé order for a delay in the time domain."),
     plot: Optional[Path] = typer.Option(None, "--plot", help="Write bode.png and step.png into this directory."),
     as_json: bool = typer.Option(False, "--json", help="Print one JSON object instead of a table."),
 ) -> None:
     """Evaluate one controller on a plant against requirements (the Python computation agent)."""
-    from controlagent.analysis import evaluate as run_eval
+    from controlagent.api import evaluate as run_eval
+    from controlagent.api import requirements
     from controlagent.loopshape import Controller, loop_shaping
-    from controlagent.requirements import assess
+    from controlagent.plant import parse_plant
+    from controlagent.report import metrics_table
 
     try:
-        g, req = parse_request(plant, pm, ts, sse, gm, overshoot)
+        g, req = parse_plant(plant), requirements(pm, ts, sse, gm, overshoot)
         if num is not None or den is not None:
             if num is None or den is None:
                 fail("give both --num and --den for your own controller")
@@ -129,21 +96,18 @@ def evaluate(
             if omega_l is None or beta_b is None:
                 fail("give --omega-l and --beta-b (and --beta-l for a lead), or your own --num/--den")
             k = loop_shaping(g, omega_l, beta_b, beta_l)
-        perf = run_eval(g, k, pade_order=pade_order)
-        result = assess(perf, req)
+        result = run_eval(g, k, req, pade_order=pade_order)
     except ControlAgentError as exc:
         fail(str(exc))
         return
+    perf = result.metrics
     plots = {}
     if plot is not None:
         from controlagent.plots import design_plots
 
         plots = {name: str(p) for name, p in design_plots(g, k, perf, plot, req).items()}
     if as_json:
-        out = {"success": result.success, "agent": g.agent, "plant": g.to_dict(),
-               "controller": {**k.to_dict(), "params": k.params}, "metrics": perf.to_dict(),
-               "verdicts": result.to_dict(), "requirements": req.to_dict(), "plots": plots}
-        typer.echo(json.dumps(out, indent=2))
+        typer.echo(json.dumps({**result.to_dict(), "plots": plots}, indent=2))
     else:
         from controlagent.plant import AGENT_CLASSES
 
@@ -152,14 +116,14 @@ def evaluate(
         if k.params:
             typer.echo("           " + ", ".join(f"{n} = {v:.6g}" for n, v in k.params.items()))
         typer.echo("")
-        typer.echo(render_table(perf, result))
+        typer.echo(metrics_table(perf, result.verdicts))
         for note in perf.notes:
             typer.echo(f"note: {note}")
         if g.delay:
             typer.echo(f"note: time response uses a Padé-{pade_order} delay model; margins use the exact delay")
         typer.echo("")
         typer.echo("SUCCESS: every requirement holds." if result.success else
-                   "FAILED: " + result.feedback())
+                   "FAILED: " + " ".join(v.message for v in result.verdicts.values() if not v.ok))
         for name, p in plots.items():
             typer.echo(f"{name} plot: {p}")
     raise typer.Exit(0 if result.success else 1)
@@ -168,107 +132,49 @@ def evaluate(
 @app.command()
 def design(
     plant: Annotated[str, typer.Argument(help='Plant, e.g. "19.95/(s+0.3897)" (same syntax as evaluate).')],
-    pm: PmOption,
-    ts: TsOption,
-    sse: SseOption = None,
-    gm: GmOption = None,
-    overshoot: OvershootOption = None,
-    backend: Optional[str] = typer.Option(None, "--backend", help="llamacpp | openai | expert (default: config, else llamacpp)."),
-    model: Optional[str] = typer.Option(None, "--model", help="Registry name or GGUF path (default: the embedded model)."),
-    adapter: Optional[str] = typer.Option(None, "--adapter", help="LoRA adapter: registry name or GGUF path "
-                                           "(default: the shipped agent on its base model; 'none' for the bare model)."),
-    base_url: Optional[str] = typer.Option(None, "--base-url", help="OpenAI-compatible server URL (openai backend)."),
-    api_key_env: Optional[str] = typer.Option(None, "--api-key-env", help="Name of the env variable holding the API key."),
-    max_iter: Optional[int] = typer.Option(None, "--max-iter", min=1, help="Iteration budget (default: the agent's, 10/20/30)."),
-    seed: int = typer.Option(0, "--seed", help="Sampling seed."),
-    temperature: Optional[float] = typer.Option(None, "--temperature", help="Sampling temperature."),
-    compact: Optional[bool] = typer.Option(None, "--compact/--full", help="Short prompts (default for local llama.cpp "
-                                           "models and the shipped agent) or the full ones (default for HTTP models)."),
+    pm: opt.Pm,
+    ts: opt.Ts,
+    sse: opt.Sse = None,
+    gm: opt.Gm = None,
+    overshoot: opt.Overshoot = None,
+    backend: opt.Backend = None,
+    model: opt.Model = None,
+    adapter: opt.Adapter = None,
+    base_url: opt.BaseUrl = None,
+    api_key_env: opt.ApiKeyEnv = None,
+    max_iter: opt.MaxIter = None,
+    seed: opt.Seed = 0,
+    temperature: opt.Temperature = None,
+    compact: opt.Compact = None,
     trust_router: bool = typer.Option(False, "--trust-router", help="Use the LLM's routing even when it disagrees with the computed class."),
     out: Path = typer.Option(Path("design-out"), "--out", help="Folder for report.md, trace.jsonl, bode.png, step.png."),
     as_json: bool = typer.Option(False, "--json", help="Print one JSON object at the end (progress goes to stderr)."),
 ) -> None:
     """Design a controller with an LLM agent (or the expert engineer), verified by Python."""
-    from controlagent.agents.loop import LoopOptions, run_design
-    from controlagent.agents.router import route as route_plant
-    from controlagent.agents.specs import AGENTS
-    from controlagent.analysis import evaluate as run_eval
-    from controlagent.memory import describe_attempt
-    from controlagent.plant import AGENT_CLASSES
-    from controlagent.requirements import assess
-    from controlagent.trace import TraceWriter
+    from controlagent.api import design as run_design
+    from controlagent.report import metrics_table
 
-    try:
-        g, req = parse_request(plant, pm, ts, sse, gm, overshoot)
-    except ControlAgentError as exc:
-        fail(str(exc))
-        return
     say = (lambda m: typer.echo(m, err=True)) if as_json else typer.echo
     try:
-        if (backend or "").lower() == "expert":
-            from controlagent.agents.proposers import ExpertProposer
-
-            proposer, chat = ExpertProposer(), None
-        else:
-            from controlagent.agents.proposers import ChatProposer
-            from controlagent.llm.factory import make_backend
-
-            say("loading model ...")
-            chat = make_backend(backend, model=model, adapter=adapter, base_url=base_url, api_key_env=api_key_env)
-            proposer = ChatProposer(chat, adapter)
-        rt = route_plant(g, req, chat, trust_llm=trust_router, seed=seed)
+        d = run_design(plant, pm=pm, ts=ts, sse=sse, gm=gm, overshoot=overshoot, backend=backend, model=model,
+                       adapter=adapter, base_url=base_url, api_key_env=api_key_env, max_iter=max_iter, seed=seed,
+                       temperature=temperature, compact=compact, trust_router=trust_router, out=out, progress=say)
     except ControlAgentError as exc:
         fail(str(exc))
         return
-    if not rt.agreed:
-        say(f"router: the LLM chose agent {rt.llm_agent}, the plant is class {rt.computed_agent}; using {rt.agent}")
-    spec = AGENTS[rt.agent]
-    say(f"agent {spec.number} ({AGENT_CLASSES[spec.number]}), budget {max_iter or spec.budget}, backend "
-        f"{proposer.backend} ({proposer.model})")
-    out.mkdir(parents=True, exist_ok=True)
-    trace_path = out / "trace.jsonl"
-    trace_path.unlink(missing_ok=True)
-
-    def progress(k: int, attempt) -> None:
-        say(describe_attempt(k, attempt, spec.knob_names))
-
-    if compact is None:
-        compact = proposer.backend == "llamacpp"
-    options = LoopOptions(max_iter=max_iter, compact=compact, seed=seed, temperature=temperature)
-    with TraceWriter(trace_path) as tw:
-        tw.write("route", task=None, plant=g.to_dict(), requirements=req.to_dict(), backend=proposer.backend,
-                 model=proposer.model, **rt.to_dict())
-        result = run_design(g, req, proposer, spec, options, trace=tw, on_iteration=progress)
-    if chat is not None:
-        chat.close()
-    best = result.best
-    plots: dict[str, str] = {}
-    table = ""
-    if best is not None and best.controller is not None:
-        from controlagent.plots import design_plots
-
-        perf = run_eval(g, best.controller)
-        table = render_table(perf, assess(perf, req))
-        plots = {name: str(p) for name, p in design_plots(g, best.controller, perf, out, req).items()}
-    from controlagent.report import design_report
-
-    (out / "report.md").write_text(design_report(g, req, rt, result, proposer.backend, proposer.model,
-                                                 proposer.adapter, table, plots), encoding="utf-8")
     if as_json:
-        payload = {**result.to_dict(), "route": rt.to_dict(), "trace": str(trace_path),
-                   "report": str(out / "report.md"), "plots": plots}
-        typer.echo(json.dumps(payload, indent=2))
+        typer.echo(json.dumps(d.to_dict(), indent=2))
     else:
         typer.echo("")
-        if best is not None and best.controller is not None:
-            typer.echo(f"controller K(s) = {best.controller}")
-            typer.echo("           " + ", ".join(f"{n} = {v:.6g}" for n, v in best.controller.params.items()))
+        if d.controller is not None:
+            typer.echo(f"controller K(s) = {d.controller}")
+            typer.echo("           " + ", ".join(f"{n} = {v:.6g}" for n, v in d.controller.params.items()))
             typer.echo("")
-            typer.echo(table)
+            typer.echo(metrics_table(d.metrics, d.verdicts))
         typer.echo("")
-        typer.echo(("SUCCESS: " if result.success else "NOT MET: ") + result.reason)
-        typer.echo(f"report: {out / 'report.md'}   trace: {trace_path}")
-    raise typer.Exit(0 if result.success else 1)
+        typer.echo(("SUCCESS: " if d.success else "NOT MET: ") + d.reason)
+        typer.echo(f"report: {d.report}   trace: {d.trace}")
+    raise typer.Exit(0 if d.success else 1)
 
 
 def main() -> None:

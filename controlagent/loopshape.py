@@ -1,4 +1,4 @@
-"""The loop-shaping controller family the agents tune (SPEC §2).
+"""The loop-shaping controller family the agents tune (``docs/controller.md``).
 
 The agent picks design knobs; Python computes the gain so that the loop crosses 0 dB
 exactly at ``omega_L``::
@@ -23,15 +23,22 @@ from typing import Any, Sequence
 import numpy as np
 
 from controlagent.errors import ControllerError
-from controlagent.plant import Plant, _check_coeffs, _trim, poly_to_str
+from controlagent.plant import Plant, Rational, _check_coeffs, _trim, as_plant, system_coeffs
 
-#: Agents whose structure includes the lead term (SPEC §2).
+#: Agents whose structure includes the lead term (``docs/controller.md``).
 LEAD_AGENTS = frozenset({3, 4, 6})
 
 
 @dataclass(frozen=True)
-class Controller:
-    """A controller ``K(s) = num(s)/den(s)``; ``params`` records the knobs that built it."""
+class Controller(Rational):
+    """A controller ``K(s) = num(s)/den(s)``; ``params`` records the knobs that built it.
+
+    Examples
+    --------
+    >>> k = Controller.from_coeffs([2, 2], [1, 0])
+    >>> str(k), k.to_control().den[0][0].tolist()
+    ('(2s + 2)/(s)', [1.0, 0.0])
+    """
 
     num: tuple[float, ...]
     den: tuple[float, ...]
@@ -55,27 +62,17 @@ class Controller:
             )
         return cls(tuple(float(x) for x in n), tuple(float(x) for x in d))
 
-    def response(self, w: np.ndarray | float) -> np.ndarray:
-        """Frequency response ``K(jw)``."""
-        jw = 1j * np.asarray(w, dtype=float)
-        return np.polyval(self.num, jw) / np.polyval(self.den, jw)
-
     def zpk(self) -> tuple[np.ndarray, np.ndarray, float]:
         """Zeros, poles and gain (``K = k prod(s - z) / prod(s - p)``)."""
-        zeros = np.roots(self.num) if len(self.num) > 1 else np.array([], dtype=complex)
-        poles = np.roots(self.den) if len(self.den) > 1 else np.array([], dtype=complex)
-        return zeros, poles, self.num[0] / self.den[0]
+        return self.zeros, self.poles, self.num[0] / self.den[0]
 
     def to_dict(self) -> dict[str, Any]:
         """JSON-friendly ``{"num": [...], "den": [...]}``."""
         return {"num": list(self.num), "den": list(self.den)}
 
-    def __str__(self) -> str:
-        return f"({poly_to_str(self.num)})/({poly_to_str(self.den)})"
-
 
 def gain_sign(plant: Plant) -> float:
-    """Sign of Kp that makes the closed-loop constant term positive (SPEC §2).
+    """Sign of Kp that makes the closed-loop constant term positive (``docs/controller.md``).
 
     With the integrator in K the constant term is proportional to ``Kp * num(0)``
     (denominator monic), so Kp takes the sign of the numerator's lowest nonzero
@@ -86,13 +83,15 @@ def gain_sign(plant: Plant) -> float:
 
 
 def loop_shaping(
-    plant: Plant, omega_l: float, beta_b: float, beta_l: float | None = None
+    plant: Plant | Any, omega_l: float, beta_b: float, beta_l: float | None = None
 ) -> Controller:
     """Build ``K = Kp Ki [Kl]`` with the loop crossing 0 dB at ``omega_l``.
 
     Parameters
     ----------
     plant : Plant
+        Or anything :func:`controlagent.plant.as_plant` accepts (text, ``(num, den)``,
+        a python-control or scipy system).
     omega_l : float
         Target crossover frequency in rad/s, > 0.
     beta_b : float
@@ -100,6 +99,12 @@ def loop_shaping(
         low-frequency gain.
     beta_l : float, optional
         Lead ratio, >= 1; omitted for the PI-only structure.
+
+    Examples
+    --------
+    >>> k = loop_shaping("19.95/(s+0.3897)", omega_l=3, beta_b=3.16)
+    >>> sorted(k.params), round(k.params["Kp"], 4)
+    (['Kp', 'beta_b', 'omega_L'], 0.1516)
     """
     for name, v in (("omega_L", omega_l), ("beta_b", beta_b)) + ((("beta_l", beta_l),) if beta_l is not None else ()):
         if isinstance(v, bool) or not isinstance(v, (int, float, np.integer, np.floating)) or not math.isfinite(v):
@@ -110,6 +115,7 @@ def loop_shaping(
         raise ControllerError(f"beta_b must be >= 0, got {beta_b:g}")
     if beta_l is not None and beta_l < 1:
         raise ControllerError(f"beta_l must be >= 1, got {beta_l:g}")
+    plant = as_plant(plant)
     g = abs(complex(np.polyval(plant.num, 1j * omega_l) / np.polyval(plant.den, 1j * omega_l)))
     if not math.isfinite(g) or g == 0:
         raise ControllerError(f"|G(j{omega_l:g})| is {g:g}: omega_L sits on a plant pole or zero")
@@ -124,3 +130,32 @@ def loop_shaping(
         params["beta_l"] = float(beta_l)
     params["Kp"] = float(kp)
     return Controller(tuple(float(x) for x in _trim(num)), tuple(float(x) for x in den), params)
+
+
+def as_controller(obj: Any) -> Controller:
+    """A :class:`Controller` from text, ``(num, den)``, or a python-control / scipy system.
+
+    Examples
+    --------
+    >>> as_controller("2(s+1)/s").num
+    (2.0, 2.0)
+    >>> import control as ct
+    >>> as_controller(ct.tf([1, 3], [1, 0])).den
+    (1.0, 0.0)
+    """
+    if isinstance(obj, Controller):
+        return obj
+    if isinstance(obj, str):
+        from controlagent.plant import _Parser
+
+        value = _Parser(obj).parse()
+        if value.delay:
+            raise ControllerError("a controller cannot hold a delay")
+        return Controller.from_coeffs(_trim(value.num), _trim(value.den))
+    try:
+        num, den, delay = system_coeffs(obj, "controller")
+    except ValueError as exc:
+        raise ControllerError(str(exc)) from None
+    if delay:
+        raise ControllerError("a controller cannot hold a delay")
+    return Controller.from_coeffs(num, den)

@@ -18,6 +18,7 @@ from __future__ import annotations
 import json
 import math
 import re
+import sys
 from dataclasses import dataclass
 from typing import Any, Iterable, Sequence
 
@@ -25,7 +26,7 @@ import numpy as np
 
 from controlagent.errors import PlantError
 
-#: Agent numbers and the plant class each one designs for (SPEC §1).
+#: Agent numbers and the plant class each one designs for (``docs/design-loop.md``).
 AGENT_CLASSES: dict[int, str] = {
     1: "first-order stable",
     2: "first-order unstable",
@@ -56,12 +57,84 @@ def _check_coeffs(name: str, values: Iterable[Any]) -> np.ndarray:
     return np.asarray(out, dtype=float)
 
 
+class Rational:
+    """What a plant and a controller share: ``num(s)/den(s) * exp(-delay s)``, highest power first.
+
+    Subclasses are frozen dataclasses with ``num`` and ``den`` tuples (and a ``delay``);
+    this base gives them the frequency response, poles and zeros, a readable form and
+    the conversions to python-control and :mod:`scipy.signal`.
+    """
+
+    num: tuple[float, ...]
+    den: tuple[float, ...]
+    delay: float = 0.0
+
+    @property
+    def poles(self) -> np.ndarray:
+        """Roots of the denominator."""
+        return np.roots(self.den) if len(self.den) > 1 else np.array([], dtype=complex)
+
+    @property
+    def zeros(self) -> np.ndarray:
+        """Roots of the numerator."""
+        return np.roots(self.num) if len(self.num) > 1 else np.array([], dtype=complex)
+
+    def response(self, w: np.ndarray | float) -> np.ndarray:
+        """Exact frequency response at ``s = jw``, delay included."""
+        jw = 1j * np.asarray(w, dtype=float)
+        value = np.polyval(self.num, jw) / np.polyval(self.den, jw)
+        return value * np.exp(-jw * self.delay) if self.delay else value
+
+    def _rational(self, pade_order: int | None) -> tuple[np.ndarray, np.ndarray]:
+        num, den = np.asarray(self.num, dtype=float), np.asarray(self.den, dtype=float)
+        if not self.delay:
+            return num, den
+        if pade_order is None:
+            raise ValueError(f"{self} has a delay of {self.delay:g} s, which a rational transfer function cannot "
+                             "hold; pass pade_order=N for a Pade model of it")
+        from controlagent.analysis import pade
+
+        pn, pd = pade(self.delay, pade_order)
+        return np.polymul(num, pn), np.polymul(den, pd)
+
+    def to_control(self, pade_order: int | None = None) -> Any:
+        """A python-control ``TransferFunction`` (a delay needs ``pade_order``: python-control has none).
+
+        >>> g = parse_plant("19.95/(s+0.3897)").to_control()
+        >>> type(g).__name__, g.num[0][0].tolist(), g.den[0][0].tolist()
+        ('TransferFunction', [19.95], [1.0, 0.3897])
+        """
+        import control
+
+        return control.tf(*self._rational(pade_order))
+
+    def to_scipy(self, pade_order: int | None = None) -> Any:
+        """A :class:`scipy.signal.TransferFunction` (a delay needs ``pade_order``, as in :meth:`to_control`).
+
+        >>> parse_plant("2/(s+1)").to_scipy().den.tolist()
+        [1.0, 1.0]
+        """
+        from scipy import signal
+
+        return signal.TransferFunction(*self._rational(pade_order))
+
+    def __str__(self) -> str:
+        text = f"({poly_to_str(self.num)})/({poly_to_str(self.den)})"
+        return text + (f"*exp(-{self.delay:g}s)" if self.delay else "")
+
+
 @dataclass(frozen=True)
-class Plant:
+class Plant(Rational):
     """A SISO plant ``num(s)/den(s) * exp(-delay s)`` with a monic denominator.
 
     Coefficients are highest power first. Construct with :meth:`from_coeffs` (which
-    validates and normalises) or :func:`parse_plant`.
+    validates and normalises), :func:`parse_plant`, or :func:`controlagent.as_plant`
+    from python-control and scipy systems.
+
+    Examples
+    --------
+    >>> Plant.from_coeffs([2], [2, 1], delay=0.1)
+    Plant(num=(1.0,), den=(1.0, 0.5), delay=0.1)
     """
 
     num: tuple[float, ...]
@@ -102,41 +175,22 @@ class Plant:
         return len(self.den) - 1
 
     @property
-    def poles(self) -> np.ndarray:
-        """Roots of the denominator."""
-        return np.roots(self.den)
-
-    @property
-    def zeros(self) -> np.ndarray:
-        """Roots of the numerator."""
-        return np.roots(self.num) if len(self.num) > 1 else np.array([], dtype=complex)
-
-    @property
     def is_stable(self) -> bool:
         """True when every open-loop pole lies strictly in the left half-plane."""
         return bool(np.all(self.poles.real < 0))
 
     @property
     def agent(self) -> int:
-        """The task-specific agent (1-6) for this plant, per SPEC §1."""
+        """The task-specific agent (1-6) for this plant (see ``docs/design-loop.md``)."""
         return classify(self)
-
-    def response(self, w: np.ndarray | float) -> np.ndarray:
-        """Exact frequency response ``G(jw)``, delay included."""
-        jw = 1j * np.asarray(w, dtype=float)
-        return np.polyval(self.num, jw) / np.polyval(self.den, jw) * np.exp(-jw * self.delay)
 
     def to_dict(self) -> dict[str, Any]:
         """JSON-friendly form: ``{"num": [...], "den": [...], "delay": x}``."""
         return {"num": list(self.num), "den": list(self.den), "delay": self.delay}
 
-    def __str__(self) -> str:
-        text = f"({poly_to_str(self.num)})/({poly_to_str(self.den)})"
-        return text + (f"*exp(-{self.delay:g}s)" if self.delay else "")
-
 
 def classify(plant: Plant) -> int:
-    """Agent number for a plant: order, pole locations and delay decide (SPEC §1).
+    """Agent number for a plant: order, pole locations and delay decide (``docs/design-loop.md``).
 
     Second-order plants with delay have no dedicated agent; they go to the general
     higher-order agent (6), whose lead-plus-PI structure covers them.
@@ -475,3 +529,79 @@ def parse_plant(text: str) -> Plant:
     if value.delay < 0:
         raise PlantError(f"negative delay {value.delay:g} s (exp with a positive exponent): a plant cannot respond before its input")
     return Plant.from_coeffs(_trim(value.num), _trim(value.den), round(value.delay, 15))
+
+
+# --------------------------------------------------------------------------- other libraries' systems
+
+def system_coeffs(obj: Any, what: str = "plant") -> tuple[Any, Any, float]:
+    """``(num, den, delay)`` of a tuple or a SISO python-control / :mod:`scipy.signal` system.
+
+    Only objects of libraries the caller has already imported are recognised, so this
+    module imports neither. Raises :class:`TypeError` for anything else and
+    :class:`ValueError` for MIMO or discrete-time systems.
+    """
+    if isinstance(obj, (tuple, list)):
+        if len(obj) not in (2, 3):
+            raise TypeError(f"a {what} given as a tuple must be (num, den) or (num, den, delay), got {len(obj)} items")
+        num, den = (np.atleast_1d(np.asarray(c, dtype=object)) for c in obj[:2])
+        if num.ndim != 1 or den.ndim != 1:
+            raise ValueError(f"{what} coefficients must be flat lists of numbers (a MIMO system is not supported)")
+        return list(num), list(den), obj[2] if len(obj) == 3 else 0.0
+    control = sys.modules.get("control")
+    if control is not None and isinstance(obj, control.LTI):
+        if obj.ninputs != 1 or obj.noutputs != 1:
+            raise ValueError(f"the {what} is MIMO ({obj.noutputs} outputs, {obj.ninputs} inputs); give a SISO system")
+        if obj.isdtime(strict=True):
+            raise ValueError(f"the {what} is a discrete-time system (dt={obj.dt}); give a continuous-time one")
+        if not isinstance(obj, control.TransferFunction):
+            obj = control.tf(obj)
+        return list(obj.num[0][0]), list(obj.den[0][0]), 0.0
+    signal = sys.modules.get("scipy.signal")
+    if signal is not None and isinstance(obj, (signal.lti, signal.dlti)):
+        if isinstance(obj, signal.dlti):
+            raise ValueError(f"the {what} is a discrete-time scipy system (dt={obj.dt}); give a continuous-time one")
+        tf = obj.to_tf()
+        if np.ndim(tf.num) != 1 or np.ndim(tf.den) != 1:
+            raise ValueError(f"the {what} has several outputs or inputs; give a SISO system")
+        return list(tf.num), list(tf.den), 0.0
+    raise TypeError(f"cannot make a {what} from an object of type {type(obj).__name__!r}: give text like '1/(s+1)', (num, den), "
+                    "(num, den, delay), a python-control TransferFunction or a scipy.signal lti")
+
+
+def as_plant(obj: Any, delay: float | None = None) -> Plant:
+    """A :class:`Plant` from text, ``(num, den[, delay])``, or a python-control / scipy system.
+
+    Parameters
+    ----------
+    obj : str, tuple, Plant, control.TransferFunction, control.StateSpace or scipy.signal.lti
+        A SISO continuous-time system.
+    delay : float, optional
+        Input delay in seconds, for systems that cannot hold one (python-control, scipy).
+
+    Examples
+    --------
+    >>> import control as ct
+    >>> as_plant(ct.tf([8.79], [1, 4]), delay=0.14).agent
+    5
+    >>> as_plant(([1], [1, 2], 0.5))
+    Plant(num=(1.0,), den=(1.0, 2.0), delay=0.5)
+    >>> try:
+    ...     as_plant(ct.tf([[[1]], [[2]]], [[[1, 1]], [[1, 2]]]))
+    ... except ValueError as exc:
+    ...     print(exc)
+    the plant is MIMO (2 outputs, 1 inputs); give a SISO system
+    """
+    if isinstance(obj, Plant):
+        plant = obj
+    elif isinstance(obj, str):
+        plant = parse_plant(obj)
+    else:
+        try:
+            plant = Plant.from_coeffs(*system_coeffs(obj, "plant"))
+        except ValueError as exc:
+            raise PlantError(str(exc)) from None
+    if delay is None:
+        return plant
+    if plant.delay:
+        raise PlantError(f"the plant already has a delay of {plant.delay:g} s; do not also pass delay={delay!r}")
+    return Plant.from_coeffs(plant.num, plant.den, delay)

@@ -1,6 +1,7 @@
-"""Bode and step-response plots of a design, written as PNG with matplotlib's Agg backend.
+"""Bode and step-response plots of a design, written as PNG files.
 
-Import this module only when plotting: it pulls in matplotlib.
+Import this module only when plotting: it pulls in matplotlib (never pyplot, so the
+user's matplotlib backend and open figures are left alone).
 """
 
 from __future__ import annotations
@@ -8,16 +9,13 @@ from __future__ import annotations
 import math
 from pathlib import Path
 
-import matplotlib
+import numpy as np
+from matplotlib.figure import Figure
 
-matplotlib.use("Agg")
-import matplotlib.pyplot as plt  # noqa: E402
-import numpy as np  # noqa: E402
-
-from controlagent.analysis import Performance, SETTLING_BAND, _Loop, _Phase, step_response  # noqa: E402
-from controlagent.loopshape import Controller  # noqa: E402
-from controlagent.plant import Plant  # noqa: E402
-from controlagent.requirements import Requirements  # noqa: E402
+from controlagent.analysis import SETTLING_BAND, Performance, _Loop, _Phase, step_response
+from controlagent.loopshape import Controller
+from controlagent.plant import Plant
+from controlagent.requirements import Requirements
 
 
 def _freq_range(perf: Performance, plant: Plant, controller: Controller) -> np.ndarray:
@@ -36,7 +34,8 @@ def bode_plot(plant: Plant, controller: Controller, perf: Performance, path: str
     phase = _Phase(loop)
     ph = np.degrees(phase.vec(w))
     ph -= 360.0 * np.floor((ph[0] + 270.0) / 360.0)
-    fig, (ax_m, ax_p) = plt.subplots(2, 1, sharex=True, figsize=(7.5, 6.0))
+    fig = Figure(figsize=(7.5, 6.0))  # no pyplot: the user's matplotlib backend stays as it is
+    ax_m, ax_p = fig.subplots(2, 1, sharex=True)
     ax_m.semilogx(w, mag_db, color="tab:blue")
     ax_m.axhline(0, color="0.5", lw=0.8, ls="--")
     ax_m.set_ylabel("|L(jw)| [dB]")
@@ -72,14 +71,14 @@ def bode_plot(plant: Plant, controller: Controller, perf: Performance, path: str
     fig.tight_layout()
     path = Path(path)
     fig.savefig(path, dpi=110)
-    plt.close(fig)
     return path
 
 
 def step_plot(plant: Plant, controller: Controller, perf: Performance, path: str | Path,
               req: Requirements | None = None, pade_order: int = 5) -> Path:
     """Closed-loop unit step response with the ±2% band, Ts and the required window."""
-    fig, ax = plt.subplots(figsize=(7.5, 4.2))
+    fig = Figure(figsize=(7.5, 4.2))
+    ax = fig.subplots()
     resp = step_response(plant, controller, pade_order)
     if resp is None:
         ax.text(0.5, 0.5, "closed loop unstable: no step response to show", ha="center", va="center",
@@ -108,7 +107,6 @@ def step_plot(plant: Plant, controller: Controller, perf: Performance, path: str
     fig.tight_layout()
     path = Path(path)
     fig.savefig(path, dpi=110)
-    plt.close(fig)
     return path
 
 

@@ -12,6 +12,7 @@ from typing import List, Optional
 
 import typer
 
+from controlagent import cli_options as opt
 from controlagent.errors import ControlAgentError
 
 eval_app = typer.Typer(help="Run the ControlEval benchmark and report its scores.", no_args_is_help=True,
@@ -29,10 +30,10 @@ def _types(text: Optional[str]) -> Optional[list[str]]:
 
 def _local_llm(method: str, backend: str | None) -> bool:
     """Whether a method runs an in-process llama.cpp model (which gets the compact prompts)."""
-    from controlagent.config import load_config
+    from controlagent.agents.proposers import proposer_kind
     from controleval.methods import get_method
 
-    return get_method(method).llm and (backend or load_config().backend) == "llamacpp"
+    return get_method(method).llm and proposer_kind(backend).local
 
 
 @eval_app.command("run")
@@ -42,22 +43,20 @@ def run_command(
     method: str = typer.Option("controlagent", "--method", help="controlagent, expert, pidtune, zero-shot, "
                                "zero-shot-cot, few-shot, few-shot-cot, no-iteration, no-instruction, no-python, "
                                "no-feedback, no-table."),
-    backend: Optional[str] = typer.Option(None, "--backend", help="llamacpp | openai (default: config or llamacpp)."),
-    model: Optional[str] = typer.Option(None, "--model", help="Registry name or GGUF path; the model name for openai."),
-    adapter: Optional[str] = typer.Option(None, "--adapter", help="LoRA adapter: registry name or GGUF path "
-                                           "(default: the shipped agent on its base model; 'none' for the bare model)."),
-    base_url: Optional[str] = typer.Option(None, "--base-url", help="OpenAI-compatible server URL."),
-    api_key_env: Optional[str] = typer.Option(None, "--api-key-env", help="Name of the env variable with the API key."),
+    backend: opt.Backend = None,
+    model: opt.Model = None,
+    adapter: opt.Adapter = None,
+    base_url: opt.BaseUrl = None,
+    api_key_env: opt.ApiKeyEnv = None,
     trials: int = typer.Option(1, "--trials", help="Trials per task (the paper uses 5)."),
     types: Optional[str] = typer.Option(None, "--types", help="Comma-separated task types (default: all present)."),
     limit: Optional[int] = typer.Option(None, "--limit", help="Only the first N tasks of each type."),
     workers: int = typer.Option(1, "--workers", help="Parallel workers (processes; threads for openai)."),
-    seed: int = typer.Option(0, "--seed", help="Seed of the trials (sampling, pidtune crossover draws)."),
-    max_iter: Optional[int] = typer.Option(None, "--max-iter", help="Iteration budget (default: the agent's)."),
-    temperature: Optional[float] = typer.Option(None, "--temperature", help="Sampling temperature."),
+    seed: opt.Seed = 0,
+    max_iter: opt.MaxIter = None,
+    temperature: opt.Temperature = None,
     max_tokens: Optional[int] = typer.Option(None, "--max-tokens", help="Token limit of one answer."),
-    compact: Optional[bool] = typer.Option(None, "--compact/--full", help="Short prompts (default for local llama.cpp "
-                                           "models, which the shipped agent was trained on) or full ones."),
+    compact: opt.Compact = None,
     quiet: bool = typer.Option(False, "--quiet", help="No progress bar."),
 ) -> None:
     """Run a method on ControlEval tasks; rerun the same command to resume after any interruption."""

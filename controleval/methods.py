@@ -26,6 +26,7 @@ from typing import Any
 from controlagent.agents import templates
 from controlagent.agents.loop import (Answer, DesignContext, DesignResult, LoopOptions, realise, run_design,
                                       trace_iteration)
+from controlagent.agents.proposers import PROPOSERS, make_proposer, proposer_kind
 from controlagent.agents.specs import AGENTS
 from controlagent.analysis import evaluate
 from controlagent.errors import ControlAgentError
@@ -54,11 +55,12 @@ class Method:
     few_shot: bool = False
     cot: bool = False
     llm: bool = True
+    proposer: str | None = None  # a fixed proposer kind (controlagent.agents.proposers.PROPOSERS), else --backend
 
 
 METHODS: dict[str, Method] = {m.name: m for m in (
     Method("controlagent", "loop", "iterative agent loop with a language model"),
-    Method("expert", "loop", "the rule-based expert engineer through the same loop", llm=False),
+    Method("expert", "loop", "the rule-based expert engineer through the same loop", llm=False, proposer="expert"),
     Method("no-iteration", "loop", "agent loop stopped after its first design", LoopOptions(iterate=False)),
     Method("no-instruction", "loop", "agent loop without the design instruction", LoopOptions(instruction=False)),
     Method("no-python", "loop", "agent loop where the LLM computes K(s) itself", LoopOptions(python_agent=False)),
@@ -105,15 +107,17 @@ class RunConfig:
     def check(self) -> Method:
         """The method, after refusing LLM options on methods that use no language model."""
         method = get_method(self.method)
-        if (self.backend or "").lower() == "expert":
-            raise MethodError("the expert is a method of its own: use --method expert, without --backend")
+        own = [m.name for m in METHODS.values() if m.proposer and m.proposer == (self.backend or "").lower()]
+        if own:
+            raise MethodError(f"{self.backend} is a method of its own: use --method {own[0]}, without --backend")
         if not method.llm:
             given = [f"--{k.replace('_', '-')}" for k in ("backend", "model", "adapter", "base_url", "api_key_env")
                      if getattr(self, k) is not None]
             if given:
                 raise MethodError(f"method {method.name!r} uses no language model; drop {', '.join(given)}")
-        if self.perturb and method.name != "expert":
-            raise MethodError("perturbed first answers are a teacher option of --method expert")
+        if self.perturb and (method.proposer is None or "perturb" not in PROPOSERS[method.proposer].options):
+            teachers = [m.name for m in METHODS.values() if m.proposer and "perturb" in PROPOSERS[m.proposer].options]
+            raise MethodError(f"perturbed first answers are a teacher option of --method {', '.join(teachers)}")
         if self.max_iter is not None and self.max_iter < 1:
             raise MethodError(f"--max-iter must be at least 1, got {self.max_iter}")
         return method
@@ -223,6 +227,9 @@ class _PidTuner:
 
     backend, model, adapter = "none", "pidtune", None
 
+    def close(self) -> None:
+        """Nothing to release."""
+
 
 PID_NAMES = ("Kp", "Ki", "Kd", "Tf", "wc", "C", "Ts")
 
@@ -233,22 +240,13 @@ class Solver:
     def __init__(self, config: RunConfig):
         self.config = config
         self.method = config.check()
-        self.chat: Any = None
-        self.proposer: Any = None
-        if self.method.name == "expert":
-            from controlagent.agents.proposers import ExpertProposer
-
-            self.proposer = ExpertProposer(config.perturb, config.seed)
-        elif self.method.llm:
-            from controlagent.agents.proposers import ChatProposer
-            from controlagent.llm.factory import make_backend
-
-            extra = {"n_threads": config.n_threads} if config.n_threads else {}
-            self.chat = make_backend(config.backend, model=config.model, adapter=config.adapter,
-                                     base_url=config.base_url, api_key_env=config.api_key_env, **extra)
-            self.proposer = ChatProposer(self.chat, config.adapter)
-        else:
-            self.proposer = _PidTuner()
+        self.proposer: Any = _PidTuner()
+        if self.method.kind != "pidtune":
+            kind = proposer_kind(self.method.proposer or config.backend)
+            threads = config.n_threads if "n_threads" in kind.options else None  # the runner's per-worker share
+            self.proposer = make_proposer(kind.name, seed=config.seed, model=config.model, adapter=config.adapter,
+                                          base_url=config.base_url, api_key_env=config.api_key_env,
+                                          n_threads=threads, perturb=config.perturb)
 
     def options(self, trial: int) -> LoopOptions:
         """The method's loop switches with this run's budget and sampling settings."""
@@ -329,9 +327,7 @@ class Solver:
         return result
 
     def close(self) -> None:
-        if self.chat is not None:
-            self.chat.close()
-            self.chat = None
+        self.proposer.close()
 
 
 def _row(task: Task, trial: int, method: str, result: DesignResult) -> Row:

@@ -204,8 +204,11 @@ def describe_backend(config: RunConfig) -> dict[str, Any]:
     manifest check happens before anything slow.
     """
     method = config.check()
-    if method.name == "expert":
-        return {"backend": "expert", "model": "expert-rules", "adapter": None, "base_url": None, "files": {}}
+    if method.proposer is not None:
+        from controlagent.agents.proposers import PROPOSERS
+
+        kind = PROPOSERS[method.proposer]
+        return {"backend": kind.name, "model": kind.model, "adapter": None, "base_url": None, "files": {}}
     if not method.llm:
         return {"backend": "none", "model": method.name, "adapter": None, "base_url": None, "files": {}}
     from controlagent.config import load_config

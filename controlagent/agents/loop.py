@@ -14,6 +14,7 @@ import time
 from dataclasses import dataclass, field
 from typing import Any, Callable, Protocol, Sequence
 
+from controlagent._blas import single_thread_blas
 from controlagent.agents import templates
 from controlagent.agents.specs import AGENTS, AgentSpec
 from controlagent.agents.table import Candidate, design_table, render_table
@@ -211,8 +212,14 @@ def run_design(
     task: str | None = None,
     on_iteration: Callable[[int, Attempt], None] | None = None,
 ) -> DesignResult:
-    """Iterate until the requirements hold or the budget is spent."""
-    spec = spec or AGENTS[plant.agent]
+    """Iterate until the requirements hold or the budget is spent (BLAS pinned to one thread meanwhile)."""
+    with single_thread_blas():
+        return _run_design(plant, req, proposer, spec or AGENTS[plant.agent], options, trace, task, on_iteration)
+
+
+def _run_design(plant: Plant, req: Requirements, proposer: Proposer, spec: AgentSpec, options: LoopOptions,
+                trace: TraceWriter | None, task: str | None,
+                on_iteration: Callable[[int, Attempt], None] | None) -> DesignResult:
     budget = 1 if not options.iterate else (options.max_iter or spec.budget)
     memory = DesignMemory(spec.knob_names)
     schema = spec.schema() if options.python_agent else COEFFICIENT_SCHEMA

@@ -1,4 +1,12 @@
-"""Who answers a design prompt: a chat backend (any LLM) or the expert engineer."""
+"""Who answers a design prompt: a chat backend (any LLM) or the expert engineer.
+
+Every kind of proposer is a :class:`ProposerKind` in :data:`PROPOSERS`, built by one
+factory, :func:`make_proposer`; the CLI, the library API and the benchmark all go
+through it, so no caller knows a proposer by name. A kind lists the options it uses and
+refuses the others, so a flag is never silently ignored. Chat backends registered with
+:func:`controlagent.llm.factory.register_backend` (or by entry point) but not listed
+here are built as chat proposers that take every option.
+"""
 
 from __future__ import annotations
 
@@ -7,16 +15,19 @@ import json
 import math
 import random
 import time
+from collections.abc import Callable
+from dataclasses import dataclass
 from typing import Any
 
 from controlagent.agents.loop import Answer, DesignContext, LoopOptions
+from controlagent.config import ConfigError, load_config
 
 
 class ChatProposer:
     """Adapts a :class:`controlagent.llm.base.ChatBackend` to the design loop."""
 
     def __init__(self, chat_backend: Any, adapter: str | None = None):
-        self.chat_backend = chat_backend
+        self.chat_backend: Any = chat_backend
         self.backend = chat_backend.name
         self.model = chat_backend.model_id
         loaded = getattr(chat_backend, "adapter", None)  # the llamacpp backend may load a default adapter
@@ -27,6 +38,10 @@ class ChatProposer:
         r = self.chat_backend.chat(messages, schema=schema, temperature=options.temperature, seed=options.seed,
                                    max_tokens=options.max_tokens)
         return Answer(r.text, r.parsed, r.error, r.prompt_tokens, r.completion_tokens, r.wall_s)
+
+    def close(self) -> None:
+        """Release the model (or the HTTP session)."""
+        self.chat_backend.close()
 
 
 class ExpertProposer:
@@ -40,12 +55,16 @@ class ExpertProposer:
     """
 
     backend, model, adapter = "expert", "expert-rules", None
+    chat_backend = None  # routing is computed, not asked
 
     def __init__(self, perturb: float = 0.0, seed: int = 0):
         if not 0.0 <= perturb <= 1.0:
             raise ValueError(f"perturb must be in [0, 1], got {perturb}")
         self.perturb = perturb
         self.seed = seed
+
+    def close(self) -> None:
+        """Nothing to release."""
 
     def _rng(self, context: DesignContext) -> random.Random:
         key = json.dumps([self.seed, context.plant.to_dict(), context.requirements.to_dict()], sort_keys=True)
@@ -74,3 +93,103 @@ class ExpertProposer:
                 design, teach = "A deliberately off-target bandwidth, to learn from the feedback.", False
         parsed = {"design": design, "parameter": [float(f"{v:.6g}") for v in parameter]}
         return Answer(json.dumps(parsed), parsed, None, 0, 0, time.perf_counter() - start, teach=teach)
+
+
+# --------------------------------------------------------------------------- the registry
+
+@dataclass(frozen=True)
+class ProposerKind:
+    """One registered kind of proposer.
+
+    Attributes
+    ----------
+    name : str
+        What ``--backend`` (or ``backend=``) says.
+    options : frozenset of str
+        The options it uses, of ``model``, ``adapter``, ``base_url``, ``api_key_env``,
+        ``n_threads`` and ``perturb``; any other one given is refused.
+    local : bool
+        It loads a model into this process (progress says so; compact prompts by default).
+    model : str or None
+        Its fixed model id when it has one (a rule set), else None (the backend resolves it).
+    build : callable
+        ``build(name, seed, **options) -> proposer``.
+    """
+
+    name: str
+    options: frozenset[str]
+    local: bool
+    model: str | None
+    build: Callable[..., Any]
+
+
+def _build_expert(name: str, seed: int, perturb: float | None = None) -> ExpertProposer:
+    return ExpertProposer(perturb or 0.0, seed)
+
+
+def _build_chat(name: str, seed: int, **options: Any) -> ChatProposer:
+    from controlagent.llm.factory import make_backend
+
+    return ChatProposer(make_backend(name, **options), options.get("adapter"))
+
+
+_ALL = frozenset({"model", "adapter", "base_url", "api_key_env", "n_threads"})
+
+PROPOSERS: dict[str, ProposerKind] = {k.name: k for k in (
+    ProposerKind("llamacpp", frozenset({"model", "adapter", "n_threads"}), True, None, _build_chat),
+    ProposerKind("openai", frozenset({"model", "base_url", "api_key_env"}), False, None, _build_chat),
+    ProposerKind("expert", frozenset({"perturb"}), False, ExpertProposer.model, _build_expert),
+)}
+
+
+def proposer_kind(backend: str | None = None) -> ProposerKind:
+    """The kind ``backend`` names; None means the config file's ``backend`` (default llamacpp).
+
+    >>> proposer_kind("expert").model
+    'expert-rules'
+    """
+    name = (backend or load_config().backend).lower()
+    if name in PROPOSERS:
+        return PROPOSERS[name]
+    from controlagent.llm.factory import available_backends
+
+    if name not in available_backends():
+        known = sorted(set(PROPOSERS) | set(available_backends()))
+        raise ConfigError(f"unknown backend {name!r}; available: {', '.join(known)}")
+    return ProposerKind(name, _ALL, False, None, _build_chat)
+
+
+def make_proposer(backend: str | None = None, *, seed: int = 0, on_load: Callable[[str], None] | None = None,
+                  **options: Any) -> Any:
+    """Build the proposer ``backend`` names, refusing options it cannot use.
+
+    Parameters
+    ----------
+    backend : str, optional
+        A :data:`PROPOSERS` name or a registered chat backend; None reads the config file.
+    seed : int
+        Seed of a rule-based proposer's own choices (LLM sampling seeds go per call).
+    on_load : callable, optional
+        Told ``"loading model ..."`` before a local model loads.
+    **options
+        ``model``, ``adapter``, ``base_url``, ``api_key_env``, ``n_threads``, ``perturb``;
+        None (or a zero ``perturb``) means not given.
+
+    Examples
+    --------
+    >>> make_proposer("expert").model
+    'expert-rules'
+    >>> make_proposer("expert", model="smollm2-135m-instruct")
+    Traceback (most recent call last):
+    ...
+    controlagent.config.ConfigError: backend 'expert' cannot use --model; drop it
+    """
+    kind = proposer_kind(backend)
+    given = {k: v for k, v in options.items() if v is not None and not (k == "perturb" and v == 0)}
+    refused = [k for k in given if k not in kind.options]
+    if refused:
+        flags = ", ".join(f"--{k.replace('_', '-')}" for k in refused)
+        raise ConfigError(f"backend {kind.name!r} cannot use {flags}; drop {'it' if len(refused) == 1 else 'them'}")
+    if kind.local and on_load is not None:
+        on_load("loading model ...")
+    return kind.build(kind.name, seed, **given)
