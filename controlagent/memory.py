@@ -1,6 +1,6 @@
 """The design memory: every earlier attempt's parameters and measured performance.
 
-The memory keeps numbers, not whole past answers, so prompts stay short (SPEC §4).
+The memory keeps numbers, not whole past answers, so prompts stay short (``docs/design-loop.md``).
 """
 
 from __future__ import annotations

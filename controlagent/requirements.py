@@ -151,7 +151,7 @@ class Assessment:
 
 
 def assess(perf: Performance, req: Requirements) -> Assessment:
-    """Check a measured design against the requirements (SPEC §1: all must hold)."""
+    """Check a measured design against the requirements (all must hold; ``docs/design-loop.md``)."""
     v: dict[str, Verdict] = {}
     if perf.stable:
         v["stability"] = Verdict(True, True, "stable", "The closed loop is stable.")
@@ -216,7 +216,7 @@ def _db(x: float) -> str:
 
 
 def normalised_errors(perf: Performance, req: Requirements) -> dict[str, float | None]:
-    """Settling-time and phase-margin errors in % (SPEC §3); 0 when the requirement holds.
+    """Settling-time and phase-margin errors in % (``docs/metrics.md``); 0 when the requirement holds.
 
     The settling-time error is ``None`` when the design has no settling time.
     """

@@ -1,12 +1,12 @@
-"""Seeded generator for the nine parametric ControlEval task types (SPEC §5).
+"""Seeded generator for the nine parametric ControlEval task types (``docs/controleval.md``).
 
 ``generate(seed)`` returns 50 tasks per type, reproducible bit for bit: every family draws
 from its own child of ``numpy.random.SeedSequence(seed)`` in a fixed order, and every
 number is rounded to six significant digits before anything is derived from it, so the
 JSON text is the same on every machine. The hand-curated higher-order set is not made here.
 
-Sampling (U = uniform). Where the paper's appendix text and the SPEC differ, the SPEC
-wins (it follows the paper's released sampling code and data):
+Sampling (U = uniform). Where the paper's appendix text and its released sampling code
+and data differ, the code and data win (``docs/controleval.md`` says why):
 
 * first-order stable ``A/(s+B)``: ``A, B ~ U(0.1, 20)``, ``cT = 3/B``, PM ``U(45, 90)``;
   windows fast ``[U(0, .001cT), U(.3cT, .5cT)]``, moderate ``[U(.1cT, .5cT), U(cT, 5cT)]``,
@@ -25,7 +25,7 @@ wins (it follows the paper's released sampling code and data):
 * first-order with delay ``A exp(-theta s)/(s+B)``: ``A, B ~ U(.1, 20)``,
   ``theta ~ U(.1/B, .2/B)``, PM ``U(10, 45)``, window ``[U(4 theta, 5 theta),
   U(40 theta, 50 theta)]``, steady-state error ``1e-2``. (The appendix text gives PM
-  ``U(45, 65)`` and the window in plant time constants; the SPEC follows the released data.)
+  ``U(45, 65)`` and the window in plant time constants; the released data is followed.)
 * every task: ``gain_margin_min ~ U(5, 10)`` dB, ``overshoot_max ~ U(5, 20)`` %;
   steady-state error ``1e-4`` except the delay type. The three modes of a stable type
   share one plant and one set of margins.

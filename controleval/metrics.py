@@ -1,6 +1,6 @@
 """ControlEval scores: ASR, AgSR, iterations, cost, budget curves and convergence curves.
 
-With T trials of N tasks of one type and ``S_ij = 1`` when trial j solved task i (SPEC §5):
+With T trials of N tasks of one type and ``S_ij = 1`` when trial j solved task i (``docs/metrics.md``):
 
 * **ASR** = mean over trials of the per-trial success rate (pass@1 averaged);
 * **AgSR** = fraction of tasks solved in at least one trial (pass@T);
@@ -162,7 +162,7 @@ def trace_errors(path: Path) -> tuple[str, list[tuple[float | None, float | None
 
 
 def error_curves(run_dir: str | Path) -> dict[str, dict[str, list[float | None]]]:
-    """Mean normalised errors per iteration and type, from a run's traces (SPEC §3).
+    """Mean normalised errors per iteration and type, from a run's traces (``docs/metrics.md``).
 
     Each trace is extended to the longest in its type with its last value (0 once the
     design succeeded: the loop stopped there). The mean at an iteration is over the

@@ -151,7 +151,7 @@ def render(runs: Sequence[RunData], plots: dict[str, list[tuple[str, Path]]] | N
                  "the task's `gain_margin_min` added.\n\n"
                  + _table("method", _ours(runs, lambda s: s.asr, field="success_gm") + _paper(metrics.PAPER_ASR_GM)))
     if plots:
-        section = ["## Convergence\n\nNormalised errors (SPEC §3) averaged over the tasks of each type at every "
+        section = ["## Convergence\n\nNormalised errors (docs/metrics.md) averaged over the tasks of each type at every "
                    "iteration (a finished run keeps its last value), and the ASR each iteration budget would give."]
         for label, files in plots.items():
             section.append(f"### {label}\n\n" + "\n\n".join(f"![{cap}]({p.name})" for cap, p in files))

@@ -1,4 +1,4 @@
-"""ControlEval tasks and the ten-file JSON layout of the authors' release (SPEC §5).
+"""ControlEval tasks and the ten-file JSON layout of the authors' release (``docs/controleval.md``).
 
 A directory holds up to ten files, one per task type, named ``<type>_data.json``; each is
 a JSON list of objects::

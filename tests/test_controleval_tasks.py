@@ -1,4 +1,4 @@
-"""ControlEval tasks: the authors' ten-file layout, and the seeded generator (SPEC §5)."""
+"""ControlEval tasks: the authors' ten-file layout, and the seeded generator (docs/controleval.md)."""
 
 import json
 import math

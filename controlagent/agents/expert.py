@@ -1,6 +1,6 @@
 """The rule-based expert engineer: loop-shaping knobs from plant, requirements and history.
 
-It tunes the controller family of SPEC §2 the way a control engineer does with a Bode
+It tunes the controller family of ``docs/controller.md`` the way a control engineer does with a Bode
 plot and a step response at hand, with no LLM:
 
 * **Phase first.** At a candidate crossover ``omega_L`` the plant's phase is read off

@@ -1,4 +1,4 @@
-"""The one design loop every task-specific agent runs (paper Algorithm 1, SPEC §4).
+"""The one design loop every task-specific agent runs (paper Algorithm 1; ``docs/design-loop.md``).
 
 Each iteration builds the prompt (instruction, requirements, the memory of earlier
 designs, feedback on the last one, the response format), asks the proposer for JSON
