@@ -35,7 +35,8 @@ def single_thread_blas() -> Iterator[None]:
     global _depth, _controller, _limiter
     with _lock:
         if _depth == 0:
-            if _controller is None:  # built on first use, once numpy and scipy have loaded their BLAS
+            if _controller is None:  # built once, on first use, after the evaluator's scipy has loaded its BLAS
+                import scipy.optimize  # noqa: F401
                 from threadpoolctl import ThreadpoolController
 
                 _controller = ThreadpoolController()

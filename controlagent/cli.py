@@ -146,7 +146,8 @@ def design(
     seed: opt.Seed = 0,
     temperature: opt.Temperature = None,
     compact: opt.Compact = None,
-    trust_router: bool = typer.Option(False, "--trust-router", help="Use the LLM's routing even when it disagrees with the computed class."),
+    trust_router: bool = typer.Option(False, "--trust-router",
+                                      help="Use the LLM's routing even when it disagrees with the computed class."),
     out: Path = typer.Option(Path("design-out"), "--out", help="Folder for report.md, trace.jsonl, bode.png, step.png."),
     as_json: bool = typer.Option(False, "--json", help="Print one JSON object at the end (progress goes to stderr)."),
 ) -> None:
