@@ -107,11 +107,14 @@ def compare_command(
 ) -> None:
     """Per-type ASR of several runs side by side, with differences to the first."""
     from controleval.report import compare
+    from controleval.runner import comparability_notes
 
     if len(runs) < 2:
         _fail("give at least two run directories to compare")
     try:
         text = compare(runs)
+        for note in comparability_notes(runs):
+            typer.echo(f"note: {note}", err=True)
     except ControlAgentError as exc:
         _fail(str(exc))
         return

@@ -197,7 +197,8 @@ def generate(seed: int, n: int = TASKS_PER_TYPE) -> dict[str, list[Task]]:
 def main(argv: list[str] | None = None) -> None:
     """Write the nine generated files of one seed into a directory."""
     ap = argparse.ArgumentParser(description="Generate the nine parametric ControlEval task files.")
-    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--seed", type=int, default=0, help="seed of every draw; the same seed gives the same files "
+                    "bit for bit (default 0, the builtin fallback set)")
     ap.add_argument("--n", type=int, default=TASKS_PER_TYPE, help="tasks per type")
     ap.add_argument("--out", required=True, help="directory for the *_data.json files")
     args = ap.parse_args(argv)

@@ -10,7 +10,7 @@ feasible by a witness design in the loop-shaping family, found and re-verified b
 from __future__ import annotations
 
 import math
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
@@ -124,12 +124,16 @@ def fastest_design(plant: Plant, pm: float, seed: int = 0, tries: int = 3000) ->
     return best
 
 
-def curate(seed: int = 0) -> list[tuple[Plant, Requirements, str, str, list[float]]]:
+def curate(seed: int = 0, progress: Any = None) -> list[tuple[Plant, Requirements, str, str, list[float]]]:
     """The 50 tasks with a witness each. A hand-set window that no design reaches is
     widened around the fastest design found (to 1.5x its settling time), and that
-    widening is written into the task's description."""
+    widening is written into the task's description. ``progress`` (a text stream) gets
+    one line per task."""
     out = []
-    for i, (plant, req, scenario, what) in enumerate(curated()):
+    systems = curated()
+    for i, (plant, req, scenario, what) in enumerate(systems):
+        if progress is not None:
+            print(f"[{i + 1}/{len(systems)}] {what}", file=progress, flush=True)
         witness = find_witness(plant, req, seed=seed + i, tries=1500)
         if witness is None:
             fast = fastest_design(plant, req.phase_margin_min + 1.0, seed=seed + i)
@@ -155,7 +159,7 @@ def curated() -> list[tuple[Plant, Requirements, str, str]]:
     return out
 
 
-def build_tasks(seed: int = 0) -> list:
+def build_tasks(seed: int = 0, progress: Any = None) -> list:
     """The curated set as :class:`controleval.tasks.Task` objects of type ``higher_order``.
 
     Like every ControlEval task they also carry ``gain_margin_min ~ U(5, 10)`` dB and
@@ -165,7 +169,7 @@ def build_tasks(seed: int = 0) -> list:
 
     rng = np.random.default_rng(seed)
     tasks = []
-    for i, (plant, req, scenario, what, witness) in enumerate(curate(seed)):
+    for i, (plant, req, scenario, what, witness) in enumerate(curate(seed, progress)):
         tasks.append(Task("higher_order", i, plant, req, gain_margin_min=float(f"{rng.uniform(5, 10):.6g}"),
                           overshoot_max=float(f"{rng.uniform(5, 20):.6g}"), metadata=f"{scenario}: {what}", scenario="other",
                           witness=tuple(witness)))
@@ -359,14 +363,18 @@ def training_tasks(seed: int, n: int = 50) -> list[Task]:
 def main(argv: list[str] | None = None) -> None:
     """``python -m controleval.higher_order --out DIR``: write higher_order_data.json."""
     import argparse
+    import sys
 
     from controleval.tasks import save_tasks
 
-    ap = argparse.ArgumentParser(description="Write the curated higher-order ControlEval tasks with witnesses.")
-    ap.add_argument("--out", required=True)
-    ap.add_argument("--seed", type=int, default=0)
+    ap = argparse.ArgumentParser(description="Write the curated higher-order ControlEval tasks with witnesses "
+                                 "(about a minute: each task's witness design is searched for).")
+    ap.add_argument("--out", required=True, help="directory for higher_order_data.json")
+    ap.add_argument("--seed", type=int, default=0, help="seed of the witness searches and of gain_margin_min / "
+                    "overshoot_max (default 0, the shipped set)")
+    ap.add_argument("--quiet", action="store_true", help="no progress lines on stderr")
     args = ap.parse_args(argv)
-    tasks = build_tasks(args.seed)
+    tasks = build_tasks(args.seed, None if args.quiet else sys.stderr)
     save_tasks({"higher_order": tasks}, args.out)
     print(f"wrote {len(tasks)} higher-order tasks to {args.out}")
 

@@ -273,6 +273,23 @@ def read_manifest(run_dir: str | os.PathLike[str]) -> dict[str, Any]:
         raise RunError(f"{path}: not valid JSON: {exc}") from None
 
 
+def comparability_notes(run_dirs: Sequence[str | os.PathLike[str]]) -> list[str]:
+    """Why the scores of these runs may not compare: another task set, other tasks per type
+    (``--types``, ``--limit``), another iteration budget or trial count than the first run."""
+    def facts(m: Mapping[str, Any]) -> dict[str, Any]:
+        trials = max([c.get("trials") or 1 for c in m.get("commands") or [] if isinstance(c, dict)] or [1])
+        return {"task set": m.get("tasks"), "tasks per type": m.get("task_counts"),
+                "iteration budget": (m.get("options") or {}).get("max_iter"), "trials": trials}
+
+    first = facts(read_manifest(run_dirs[0]))
+    notes = []
+    for run_dir in run_dirs[1:]:
+        other = facts(read_manifest(run_dir))
+        notes += [f"{run_dir} differs from {run_dirs[0]} in its {what}: {json.dumps(other[what])} vs "
+                  f"{json.dumps(first[what])}" for what in first if other[what] != first[what]]
+    return notes
+
+
 def _check_identity(old: Mapping[str, Any], new: Mapping[str, Any], run_dir: Path) -> None:
     diffs = [f"{k}: {json.dumps(old.get(k))} there, {json.dumps(new.get(k))} now" for k in IDENTITY
              if old.get(k) != new.get(k)]

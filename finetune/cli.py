@@ -99,7 +99,7 @@ def export_command(
     replace: bool = typer.Option(False, "--replace", help="Replace an existing user registry entry."),
     dtype: str = typer.Option("f16", "--dtype", help="Tensor type in the file: f16 or f32."),
 ) -> None:
-    """Write the LoRA as a GGUF adapter for llama.cpp (``--adapter`` / ``lora_path``), with provenance."""
+    """Write the LoRA as a GGUF adapter for llama.cpp (for --adapter, or llama.cpp's lora_path), with provenance."""
     from controlagent.finetune.export import export, register, write_provenance
 
     try:

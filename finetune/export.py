@@ -99,16 +99,36 @@ def export(checkpoint: str | Path, out: str | Path, dtype: str = "f16") -> Path:
     return out
 
 
+def portable(value: Any) -> Any:
+    """``value`` with every absolute path made relative to the working directory, or cut to
+    its last part when it lies elsewhere: a provenance file ships, so it names no machine path.
+
+    >>> import os
+    >>> portable({"a": [os.path.join(os.getcwd(), "runs", "x")], "b": "/elsewhere/bin/controlagent eval"})
+    {'a': ['runs/x'], 'b': 'controlagent eval'}
+    """
+    if isinstance(value, dict):
+        return {k: portable(v) for k, v in value.items()}
+    if isinstance(value, list):
+        return [portable(v) for v in value]
+    if isinstance(value, str) and value.startswith("/"):
+        head, _, rest = value.partition(" ")
+        path = Path(head)
+        short = str(path.relative_to(Path.cwd())) if path.is_relative_to(Path.cwd()) else path.name
+        return f"{short} {rest}" if rest else short
+    return value
+
+
 def provenance(name: str, adapter: str | Path, checkpoint: str | Path) -> dict[str, Any]:
     """Where an exported adapter came from: file hash, base, recipe, data, training record."""
     from controlagent.models import sha256_file
 
     meta = json.loads((Path(checkpoint) / META).read_text("utf-8"))
     stats = (meta.get("dataset") or {}).get("stats") or {}
-    return {"name": name, "file": Path(adapter).name, "sha256": sha256_file(Path(adapter)), "base": meta["base"],
+    return portable({"name": name, "file": Path(adapter).name, "sha256": sha256_file(Path(adapter)), "base": meta["base"],
             "base_sha256": meta["base_sha256"], "step": meta["step"], "final_losses": meta.get("losses", [])[-10:],
             "train_seconds": meta.get("train_seconds"), "recipe": meta["recipe"],
-            "teacher_seeds": stats.get("teacher_seeds", []), "dataset": meta["dataset"]}
+            "teacher_seeds": stats.get("teacher_seeds", []), "dataset": meta["dataset"]})
 
 
 def provenance_path(adapter: str | Path) -> Path:
@@ -149,6 +169,6 @@ def record_scores(adapter: str, runs: dict[str, Path], command: list[str], label
                         "asr": {t: s.asr for t, s in metrics.by_type(run.rows).items()},
                         "mean_iterations": {t: s.mean_iterations for t, s in metrics.by_type(run.rows).items()},
                         "rows": len(run.rows), "options": run.manifest["options"]}
-    record.setdefault("controleval", {})[label] = {"command": " ".join(command), "runs": scores}
+    record.setdefault("controleval", {})[label] = portable({"command": " ".join(command), "runs": scores})
     path.write_text(json.dumps(record, indent=2) + "\n", "utf-8")
     return path

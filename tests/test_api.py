@@ -245,3 +245,22 @@ def test_no_module_is_walked_twice():
 
     names = [m.name for pkg in (ca, controleval) for m in pkgutil.walk_packages(pkg.__path__, pkg.__name__ + ".")]
     assert len(names) == len(set(names))
+
+
+def test_shipped_files_record_no_machine_paths():
+    shipped = [p for d in ("models", "prompts", "finetune/recipes") for p in (ROOT / d).rglob("*")
+               if p.is_file() and p.suffix in (".json", ".toml", ".txt", ".jinja")]
+    assert len(shipped) > 20
+    for path in shipped:
+        text = path.read_text(encoding="utf-8")
+        for marker in ("/work/", "/home/", "/root/", "/Users/", "/tmp/", ".venv", "site-packages"):
+            assert marker not in text, f"{path.relative_to(ROOT)} records a machine path ({marker})"
+
+
+def test_nothing_cites_a_document_outside_the_repository():
+    files = [p for p in ROOT.rglob("*") if p.suffix in (".py", ".md") and ".venv" not in p.parts and p.is_file()]
+    word = "SP" + "EC"  # spelled apart so that this file does not match itself
+    cited = [str(p.relative_to(ROOT)) for p in files if word in p.read_text(encoding="utf-8")]
+    assert cited == []
+    for name in ("controller", "evaluator", "design-loop", "controleval", "metrics"):
+        assert (ROOT / "docs" / f"{name}.md").is_file()

@@ -82,3 +82,18 @@ def test_clear_errors(args, message, tmp_path, monkeypatch):
     res = runner.invoke(eval_app, args)
     assert res.exit_code == 2 and message in res.output
     assert not (tmp_path / "x").exists()
+
+
+def test_compare_notes_runs_that_used_other_tasks_or_limits(runs, task_dir, tmp_path):
+    same = runner.invoke(eval_app, ["compare", str(runs / "expert"), str(runs / "pidtune")])
+    assert "note:" not in same.output
+    short = tmp_path / "short"
+    res = runner.invoke(eval_app, ["run", "--tasks", str(task_dir), "--method", "expert", "--limit", "1",
+                                   "--max-iter", "3", "--out", str(short), "--quiet"])
+    assert res.exit_code == 0, res.output
+    res = runner.invoke(eval_app, ["compare", str(runs / "expert"), str(short)])
+    assert res.exit_code == 0, res.output
+    notes = [line for line in res.output.splitlines() if line.startswith("note:")]
+    assert len(notes) == 3 and all(str(short) in n for n in notes)
+    assert any("in its tasks per type" in n for n in notes) and any("in its iteration budget: 3 vs null" in n for n in notes)
+    assert any("in its trials: 1 vs 2" in n for n in notes)
