@@ -7,7 +7,7 @@ often a successful design also meets the task's gain-margin minimum. ``--higher-
 adds the 50 curated higher-order tasks (``controleval/data/higher_order_data.json``).
 
 The expert runs in the paper protocol, without Python's design table
-(``LoopOptions(table=False)``: the expert's own ``propose`` answers); ``--table`` runs
+(``LoopOptions(protocol="paper")``: the expert's own ``propose`` answers); ``--table`` runs
 it through the table instead (its pick row, the same design).
 
 Run: ``python bench/expert_quality.py [--seeds 0 1 2] [--higher-order] [--types
@@ -50,7 +50,7 @@ def run_expert(task: Task | tuple[Plant, Requirements], budget: int | None = Non
         req = task.requirements_with_gain_margin() if gain_margin else task.requirements
     else:
         plant, req = task
-    result = run_design(plant, req, ExpertProposer(), options=LoopOptions(max_iter=budget, table=table))
+    result = run_design(plant, req, ExpertProposer(), options=LoopOptions(max_iter=budget, protocol="assisted" if table else "paper"))
     return result.success, result.iterations, result.attempts
 
 

@@ -28,6 +28,7 @@ from typing import Any
 from controlagent.agents import templates
 from controlagent.agents.loop import (PROTOCOLS, Answer, DesignContext, DesignResult, LoopOptions, check_protocol,
                                       realise, run_design, trace_iteration)
+from controlagent.agents.proposers import PROPOSERS, make_proposer, proposer_kind
 from controlagent.agents.specs import AGENTS
 from controlagent.analysis import evaluate
 from controlagent.errors import ControlAgentError
@@ -56,19 +57,20 @@ class Method:
     few_shot: bool = False
     cot: bool = False
     llm: bool = True
-    rule: str | None = None  # a rule proposer of :data:`controlagent.agents.proposers.RULES`
+    proposer: str | None = None  # a fixed proposer kind (controlagent.agents.proposers.PROPOSERS), else --backend
     protocols: tuple[str, ...] = PROTOCOLS[::-1]  # those it runs in; the first is its default
 
 
 PAPER = ("paper",)
 
+
 METHODS: dict[str, Method] = {m.name: m for m in (
     Method("controlagent", "loop", "iterative agent loop with a language model"),
-    Method("expert", "loop", "the rule-based expert engineer through the same loop", llm=False, rule="expert"),
+    Method("expert", "loop", "the rule-based expert engineer through the same loop", llm=False, proposer="expert"),
     Method("stepwise", "loop", "the paper-protocol teacher: steps a small model can compute", llm=False,
-           rule="stepwise", protocols=PAPER),
+           proposer="stepwise", protocols=PAPER),
     Method("hand-rule", "loop", "the crude floor: 4/Ts, fixed shape, one significant digit", llm=False,
-           rule="hand-rule", protocols=PAPER),
+           proposer="hand-rule", protocols=PAPER),
     Method("no-iteration", "loop", "agent loop stopped after its first design", LoopOptions(iterate=False)),
     Method("no-instruction", "loop", "agent loop without the design instruction", LoopOptions(instruction=False)),
     Method("no-python", "loop", "agent loop where the LLM computes K(s) itself", LoopOptions(python_agent=False)),
@@ -128,15 +130,17 @@ class RunConfig:
             if self.protocol not in method.protocols:
                 raise MethodError(f"method {method.name!r} runs only in the {' or '.join(method.protocols)} "
                                   f"protocol, not {self.protocol!r}")
-        if (self.backend or "").lower() == "expert":
-            raise MethodError("the expert is a method of its own: use --method expert, without --backend")
+        own = [m.name for m in METHODS.values() if m.proposer and m.proposer == (self.backend or "").lower()]
+        if own:
+            raise MethodError(f"{self.backend} is a method of its own: use --method {own[0]}, without --backend")
         if not method.llm:
             given = [f"--{k.replace('_', '-')}" for k in ("backend", "model", "adapter", "base_url", "api_key_env")
                      if getattr(self, k) is not None]
             if given:
                 raise MethodError(f"method {method.name!r} uses no language model; drop {', '.join(given)}")
-        if self.perturb and method.rule is None:
-            raise MethodError("perturbed first answers are a teacher option of the rule methods (expert, stepwise)")
+        if self.perturb and (method.proposer is None or "perturb" not in PROPOSERS[method.proposer].options):
+            teachers = [m.name for m in METHODS.values() if m.proposer and "perturb" in PROPOSERS[m.proposer].options]
+            raise MethodError(f"perturbed first answers are a teacher option of --method {', '.join(teachers)}")
         if self.max_iter is not None and self.max_iter < 1:
             raise MethodError(f"--max-iter must be at least 1, got {self.max_iter}")
         return method
@@ -247,6 +251,9 @@ class _PidTuner:
 
     backend, model, adapter = "none", "pidtune", None
 
+    def close(self) -> None:
+        """Nothing to release."""
+
 
 PID_NAMES = ("Kp", "Ki", "Kd", "Tf", "wc", "C", "Ts")
 
@@ -257,23 +264,18 @@ class Solver:
     def __init__(self, config: RunConfig):
         self.config = config
         self.method = config.check()
-        self.chat: Any = None
-        self.proposer: Any = None
-        if self.method.rule is not None:
-            from controlagent.agents.proposers import RuleProposer
+        self.proposer: Any = _PidTuner()
+        if self.method.kind != "pidtune":
+            kind = proposer_kind(self.method.proposer or config.backend)
+            threads = config.n_threads if "n_threads" in kind.options else None  # the runner's per-worker share
+            adapter = config.adapter
+            if "adapter" in kind.options:
+                from controlagent.llm.factory import protocol_adapter
 
-            self.proposer = RuleProposer(self.method.rule, config.perturb, config.seed)
-        elif self.method.llm:
-            from controlagent.agents.proposers import ChatProposer
-            from controlagent.llm.factory import make_backend, protocol_adapter
-
-            extra = {"n_threads": config.n_threads} if config.n_threads else {}
-            adapter = protocol_adapter(config.backend, config.model, config.adapter, config.run_protocol)
-            self.chat = make_backend(config.backend, model=config.model, adapter=adapter,
-                                     base_url=config.base_url, api_key_env=config.api_key_env, **extra)
-            self.proposer = ChatProposer(self.chat, adapter)
-        else:
-            self.proposer = _PidTuner()
+                adapter = protocol_adapter(kind.name, config.model, config.adapter, config.run_protocol)
+            self.proposer = make_proposer(kind.name, seed=config.seed, model=config.model, adapter=adapter,
+                                          base_url=config.base_url, api_key_env=config.api_key_env,
+                                          n_threads=threads, perturb=config.perturb)
 
     def options(self, trial: int) -> LoopOptions:
         """The method's loop switches with this run's budget and sampling settings."""
@@ -355,9 +357,7 @@ class Solver:
         return result
 
     def close(self) -> None:
-        if self.chat is not None:
-            self.chat.close()
-            self.chat = None
+        self.proposer.close()
 
 
 def _row(task: Task, trial: int, method: str, result: DesignResult, protocol: str) -> Row:

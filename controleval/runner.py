@@ -204,11 +204,11 @@ def describe_backend(config: RunConfig) -> dict[str, Any]:
     manifest check happens before anything slow.
     """
     method = config.check()
-    if method.rule is not None:
-        from controlagent.agents.proposers import RuleProposer
+    if method.proposer is not None:
+        from controlagent.agents.proposers import PROPOSERS
 
-        rule = RuleProposer(method.rule)
-        return {"backend": rule.backend, "model": rule.model, "adapter": None, "base_url": None, "files": {}}
+        kind = PROPOSERS[method.proposer]
+        return {"backend": kind.name, "model": kind.model, "adapter": None, "base_url": None, "files": {}}
     if not method.llm:
         return {"backend": "none", "model": method.name, "adapter": None, "base_url": None, "files": {}}
     from controlagent.config import load_config
@@ -272,6 +272,23 @@ def read_manifest(run_dir: str | os.PathLike[str]) -> dict[str, Any]:
         raise RunError(f"{run_dir}: no {MANIFEST} here; is this a run directory?") from None
     except json.JSONDecodeError as exc:
         raise RunError(f"{path}: not valid JSON: {exc}") from None
+
+
+def comparability_notes(run_dirs: Sequence[str | os.PathLike[str]]) -> list[str]:
+    """Why the scores of these runs may not compare: another task set, other tasks per type
+    (``--types``, ``--limit``), another iteration budget or trial count than the first run."""
+    def facts(m: Mapping[str, Any]) -> dict[str, Any]:
+        trials = max([c.get("trials") or 1 for c in m.get("commands") or [] if isinstance(c, dict)] or [1])
+        return {"task set": m.get("tasks"), "tasks per type": m.get("task_counts"),
+                "iteration budget": (m.get("options") or {}).get("max_iter"), "trials": trials}
+
+    first = facts(read_manifest(run_dirs[0]))
+    notes = []
+    for run_dir in run_dirs[1:]:
+        other = facts(read_manifest(run_dir))
+        notes += [f"{run_dir} differs from {run_dirs[0]} in its {what}: {json.dumps(other[what])} vs "
+                  f"{json.dumps(first[what])}" for what in first if other[what] != first[what]]
+    return notes
 
 
 def _check_identity(old: Mapping[str, Any], new: Mapping[str, Any], run_dir: Path) -> None:

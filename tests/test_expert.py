@@ -1,15 +1,17 @@
 """The rule-based expert engineer: correct designs, deterministic, sensible reactions."""
 
 import math
+from pathlib import Path
 
 import pytest
 
-from controlagent.agents.expert import MAX_DESIGN_CHARS, Attempt, Proposal, propose
+from controlagent.agents.expert import MAX_DESIGN_CHARS, Attempt, Proposal, candidates, propose
 from controlagent.analysis import evaluate
 from controlagent.loopshape import loop_shaping
 from controlagent.plant import parse_plant
 from controlagent.requirements import Requirements, assess
 from controleval.generate import generate
+from controleval.tasks import load_task_file
 
 from controlagent.agents.loop import LoopOptions, run_design
 from controlagent.agents.proposers import ExpertProposer
@@ -176,12 +178,7 @@ def test_success_rate_on_a_generated_sample():
                 check_bounds(task.agent, propose(task.agent, task.plant, task.requirements, attempts[:i]))
 
 
-# --------------------------------------------------------------------------- issue 10 item 3
-
-from pathlib import Path
-
-from controlagent.agents.expert import candidates
-from controleval.tasks import load_task_file
+# --------------------------------------------------------------------------- out of reach, stalled searches
 
 HIGHER_ORDER = load_task_file(Path(__file__).resolve().parents[1] / "controleval" / "data" / "higher_order_data.json",
                               "higher_order")
@@ -190,7 +187,7 @@ HIGHER_ORDER = load_task_file(Path(__file__).resolve().parents[1] / "controleval
 def run_paper(task, budget=None):
     """The paper protocol: the expert's own propose, no design table in the loop."""
     result = run_design(task.plant, task.requirements, ExpertProposer(),
-                        options=LoopOptions(max_iter=budget, table=False))
+                        options=LoopOptions(max_iter=budget, protocol="paper"))
     return result.success, result.iterations, result.attempts
 
 
