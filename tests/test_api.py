@@ -184,7 +184,7 @@ def test_evaluate_pins_blas_only_while_it_runs():
 # --------------------------------------------------------------------------- one factory, one CLI
 
 def test_every_proposer_kind_is_built_by_the_factory_and_refuses_what_it_cannot_use():
-    assert set(PROPOSERS) == {"llamacpp", "openai", "expert"}
+    assert set(PROPOSERS) == {"llamacpp", "openai", "expert", "stepwise", "hand-rule"}
     with pytest.raises(ConfigError, match="backend 'expert' cannot use --model, --adapter; drop them"):
         make_proposer("expert", model="m", adapter="a")
     with pytest.raises(ConfigError, match="backend 'openai' cannot use --adapter"):
