@@ -16,7 +16,7 @@ import sys
 from collections import Counter
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Iterable, Sequence, TextIO
+from typing import Any, Iterable, Iterator, Sequence, TextIO
 
 from controlagent.errors import ControlAgentError
 from controlagent.trace import read_trace
@@ -179,16 +179,26 @@ def _stats(examples: Sequence[Example]) -> dict[str, Any]:
     }
 
 
-def teacher_seeds(run_dirs: Sequence[str | Path]) -> list[int]:
-    """Generator seeds of the task sets behind these runs (from their manifests)."""
-    seeds = set()
+def _manifests(run_dirs: Sequence[str | Path]) -> Iterator[dict[str, Any]]:
     for d in run_dirs:
         for manifest in [Path(d) / "manifest.json", *Path(d).glob("*/manifest.json")] if Path(d).is_dir() else []:
             if manifest.is_file():
-                source = json.loads(manifest.read_text("utf-8")).get("tasks", {}).get("source", "")
-                if source.startswith("generated-seed-"):
-                    seeds.add(int(source.removeprefix("generated-seed-")))
+                yield json.loads(manifest.read_text("utf-8"))
+
+
+def teacher_seeds(run_dirs: Sequence[str | Path]) -> list[int]:
+    """Generator seeds of the task sets behind these runs (from their manifests)."""
+    seeds = set()
+    for m in _manifests(run_dirs):
+        source = m.get("tasks", {}).get("source", "")
+        if source.startswith("generated-seed-"):
+            seeds.add(int(source.removeprefix("generated-seed-")))
     return sorted(seeds)
+
+
+def teacher_protocols(run_dirs: Sequence[str | Path]) -> list[str]:
+    """The protocols the traces behind these runs were made in (older runs: assisted)."""
+    return sorted({m.get("protocol", "assisted") for m in _manifests(run_dirs)})
 
 
 def build_dataset(run_dirs: Sequence[str | Path], out: str | Path, *, include_failed: bool = False,
@@ -214,7 +224,7 @@ def build_dataset(run_dirs: Sequence[str | Path], out: str | Path, *, include_fa
     })
     dd.save_to_disk(str(out))
     stats = {
-        "teacher_seeds": teacher_seeds(run_dirs),
+        "teacher_seeds": teacher_seeds(run_dirs), "protocols": teacher_protocols(run_dirs),
         "trace_files": len(files), "examples_before_dedup": len(raw), "include_failed": include_failed,
         "validation_fraction": validation, "seed": seed,
         "sources": sorted({str(Path(d).resolve()) for d in run_dirs}),
