@@ -17,7 +17,10 @@ import typer
 from controlagent.cli_models import models_app
 from controlagent.finetune.cli import finetune_app
 from controleval.cli import eval_app
+from controlagent.cli_errors import cli_command, set_debug
 from controlagent.errors import ControlAgentError
+from controlagent.limits import MAX_ITERATIONS
+from controlagent.outputs import out_dir_arg, prepare_dir, write_text
 
 app = typer.Typer(
     help="Design and check feedback controllers with local LLM agents, offline.",
@@ -27,6 +30,12 @@ app = typer.Typer(
 app.add_typer(models_app, name="models")
 app.add_typer(eval_app, name="eval")
 app.add_typer(finetune_app, name="finetune")
+
+
+@app.callback()
+def _options(debug: bool = typer.Option(False, "--debug", help="Show a traceback with an error.")) -> None:
+    """Design and check feedback controllers with local LLM agents, offline."""
+    set_debug(debug)
 
 
 PmOption = Annotated[float, typer.Option("--pm", help="Minimum phase margin (deg).")]
@@ -96,6 +105,7 @@ def render_table(perf: Any, assessment: Any) -> str:
 
 
 @app.command()
+@cli_command
 def evaluate(
     plant: Annotated[str, typer.Argument(help='Plant, e.g. "19.95/(s+0.3897)", "num=[1] den=[1 2] delay=0.1" or JSON.')],
     pm: PmOption,
@@ -109,7 +119,7 @@ def evaluate(
     gm: GmOption = None,
     overshoot: OvershootOption = None,
     pade_order: int = typer.Option(5, "--pade-order", min=1, max=12, help="Padé order for a delay in the time domain."),
-    plot: Optional[Path] = typer.Option(None, "--plot", help="Write bode.png and step.png into this directory."),
+    plot: Optional[Path] = typer.Option(None, "--plot", parser=out_dir_arg, help="Write bode.png and step.png into this directory."),
     as_json: bool = typer.Option(False, "--json", help="Print one JSON object instead of a table."),
 ) -> None:
     """Evaluate one controller on a plant against requirements (the Python computation agent)."""
@@ -119,6 +129,8 @@ def evaluate(
 
     try:
         g, req = parse_request(plant, pm, ts, sse, gm, overshoot)
+        if plot is not None:
+            prepare_dir(plot, "--plot directory")
         if num is not None or den is not None:
             if num is None or den is None:
                 fail("give both --num and --den for your own controller")
@@ -166,6 +178,7 @@ def evaluate(
 
 
 @app.command()
+@cli_command
 def design(
     plant: Annotated[str, typer.Argument(help='Plant, e.g. "19.95/(s+0.3897)" (same syntax as evaluate).')],
     pm: PmOption,
@@ -179,19 +192,20 @@ def design(
                                            "(default: the shipped agent on its base model; 'none' for the bare model)."),
     base_url: Optional[str] = typer.Option(None, "--base-url", help="OpenAI-compatible server URL (openai backend)."),
     api_key_env: Optional[str] = typer.Option(None, "--api-key-env", help="Name of the env variable holding the API key."),
-    max_iter: Optional[int] = typer.Option(None, "--max-iter", min=1, help="Iteration budget (default: the agent's, 10/20/30)."),
+    max_iter: Optional[int] = typer.Option(None, "--max-iter", min=1, max=MAX_ITERATIONS, help="Iteration budget (default: the agent's, 10/20/30)."),
     seed: int = typer.Option(0, "--seed", help="Sampling seed."),
     temperature: Optional[float] = typer.Option(None, "--temperature", help="Sampling temperature."),
     compact: Optional[bool] = typer.Option(None, "--compact/--full", help="Short prompts (default for local llama.cpp "
                                            "models and the shipped agent) or the full ones (default for HTTP models)."),
     trust_router: bool = typer.Option(False, "--trust-router", help="Use the LLM's routing even when it disagrees with the computed class."),
-    out: Path = typer.Option(Path("design-out"), "--out", help="Folder for report.md, trace.jsonl, bode.png, step.png."),
+    out: Path = typer.Option(Path("design-out"), "--out", parser=out_dir_arg, help="Folder for report.md, trace.jsonl, bode.png, step.png."),
     as_json: bool = typer.Option(False, "--json", help="Print one JSON object at the end (progress goes to stderr)."),
 ) -> None:
     """Design a controller with an LLM agent (or the expert engineer), verified by Python."""
     from controlagent.agents.loop import LoopOptions, run_design
     from controlagent.agents.router import route as route_plant
     from controlagent.agents.specs import AGENTS
+    from controlagent.llm.base import check_sampling
     from controlagent.analysis import evaluate as run_eval
     from controlagent.memory import describe_attempt
     from controlagent.plant import AGENT_CLASSES
@@ -200,6 +214,8 @@ def design(
 
     try:
         g, req = parse_request(plant, pm, ts, sse, gm, overshoot)
+        check_sampling(temperature=temperature, seed=seed)
+        prepare_dir(out, "--out directory")
     except ControlAgentError as exc:
         fail(str(exc))
         return
@@ -225,7 +241,6 @@ def design(
     spec = AGENTS[rt.agent]
     say(f"agent {spec.number} ({AGENT_CLASSES[spec.number]}), budget {max_iter or spec.budget}, backend "
         f"{proposer.backend} ({proposer.model})")
-    out.mkdir(parents=True, exist_ok=True)
     trace_path = out / "trace.jsonl"
     trace_path.unlink(missing_ok=True)
 
@@ -252,8 +267,8 @@ def design(
         plots = {name: str(p) for name, p in design_plots(g, best.controller, perf, out, req).items()}
     from controlagent.report import design_report
 
-    (out / "report.md").write_text(design_report(g, req, rt, result, proposer.backend, proposer.model,
-                                                 proposer.adapter, table, plots), encoding="utf-8")
+    write_text(out / "report.md", design_report(g, req, rt, result, proposer.backend, proposer.model,
+                                                proposer.adapter, table, plots))
     if as_json:
         payload = {**result.to_dict(), "route": rt.to_dict(), "trace": str(trace_path),
                    "report": str(out / "report.md"), "plots": plots}

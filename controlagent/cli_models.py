@@ -9,6 +9,7 @@ from typing import Annotated
 
 import typer
 
+from controlagent.cli_errors import cli_command
 from controlagent.errors import ControlAgentError
 
 models_app = typer.Typer(help="Model registry: list, verify, locate and add GGUF models.", no_args_is_help=True)
@@ -16,12 +17,12 @@ models_app = typer.Typer(help="Model registry: list, verify, locate and add GGUF
 
 @contextlib.contextmanager
 def _user_errors() -> Iterator[None]:
-    """Print a user error as one line on stderr and exit 1, instead of a traceback."""
+    """Print a user error as one line on stderr and exit 2, instead of a traceback."""
     try:
         yield
     except ControlAgentError as exc:
         typer.echo(f"error: {exc}", err=True)
-        raise typer.Exit(1) from None
+        raise typer.Exit(2) from None
 
 
 def _size(size: int) -> str:
@@ -29,6 +30,7 @@ def _size(size: int) -> str:
 
 
 @models_app.command("list")
+@cli_command
 def list_models() -> None:
     """Show the known models: name, kind, size, source and state (* = default)."""
     from controlagent.config import load_config
@@ -61,6 +63,7 @@ def list_models() -> None:
 
 
 @models_app.command("verify")
+@cli_command
 def verify(
     name: Annotated[
         str | None, typer.Argument(help="Model to check; all present models when omitted.", metavar="NAME")
@@ -90,6 +93,7 @@ def verify(
 
 
 @models_app.command("path")
+@cli_command
 def path(name: Annotated[str, typer.Argument(help="Registry name or GGUF path.", metavar="NAME")]) -> None:
     """Print a model's verified file path (assembling it first when needed)."""
     from controlagent.models import resolve_model
@@ -99,6 +103,7 @@ def path(name: Annotated[str, typer.Argument(help="Registry name or GGUF path.",
 
 
 @models_app.command("add")
+@cli_command
 def add(
     name: Annotated[str, typer.Argument(help="Name to register.", metavar="NAME")],
     file: Annotated[Path, typer.Argument(help="The GGUF file.", metavar="PATH")],

@@ -16,6 +16,7 @@ import numpy as np  # noqa: E402
 
 from controlagent.analysis import Performance, SETTLING_BAND, _Loop, _Phase, step_response  # noqa: E402
 from controlagent.loopshape import Controller  # noqa: E402
+from controlagent.outputs import prepare_dir, save_figure  # noqa: E402
 from controlagent.plant import Plant  # noqa: E402
 from controlagent.requirements import Requirements  # noqa: E402
 
@@ -71,7 +72,7 @@ def bode_plot(plant: Plant, controller: Controller, perf: Performance, path: str
         ax.grid(True, which="both", alpha=0.3)
     fig.tight_layout()
     path = Path(path)
-    fig.savefig(path, dpi=110)
+    save_figure(fig, path, dpi=110)
     plt.close(fig)
     return path
 
@@ -107,7 +108,7 @@ def step_plot(plant: Plant, controller: Controller, perf: Performance, path: str
     ax.grid(True, alpha=0.3)
     fig.tight_layout()
     path = Path(path)
-    fig.savefig(path, dpi=110)
+    save_figure(fig, path, dpi=110)
     plt.close(fig)
     return path
 
@@ -116,6 +117,6 @@ def design_plots(plant: Plant, controller: Controller, perf: Performance, out_di
                  req: Requirements | None = None) -> dict[str, Path]:
     """Write ``bode.png`` and ``step.png`` into ``out_dir`` and return their paths."""
     out = Path(out_dir)
-    out.mkdir(parents=True, exist_ok=True)
+    out = prepare_dir(out)
     return {"bode": bode_plot(plant, controller, perf, out / "bode.png"),
             "step": step_plot(plant, controller, perf, out / "step.png", req)}

@@ -26,6 +26,8 @@ import json
 from pathlib import Path
 from typing import Any, Iterator
 
+from controlagent.outputs import open_append
+
 TRACE_VERSION = 1
 
 
@@ -35,7 +37,7 @@ class TraceWriter:
     def __init__(self, path: str | Path):
         self.path = Path(path)
         self.path.parent.mkdir(parents=True, exist_ok=True)
-        self._fh = self.path.open("a", encoding="utf-8")
+        self._fh = open_append(self.path)
 
     def write(self, kind: str, **fields: Any) -> None:
         record = {"trace_version": TRACE_VERSION, "kind": kind, **fields}

@@ -12,7 +12,9 @@ from typing import List, Optional
 
 import typer
 
+from controlagent.cli_errors import cli_command
 from controlagent.errors import ControlAgentError
+from controlagent.outputs import out_dir_arg, out_file_arg, write_text
 
 eval_app = typer.Typer(help="Run the ControlEval benchmark and report its scores.", no_args_is_help=True,
                        add_completion=False)
@@ -36,8 +38,9 @@ def _local_llm(method: str, backend: str | None) -> bool:
 
 
 @eval_app.command("run")
+@cli_command
 def run_command(
-    out: Path = typer.Option(..., "--out", help="Run directory (created, or resumed when it holds the same run)."),
+    out: Path = typer.Option(..., "--out", parser=out_dir_arg, help="Run directory (created, or resumed when it holds the same run)."),
     tasks: str = typer.Option("builtin", "--tasks", help="'builtin' or a directory of <type>_data.json files."),
     method: str = typer.Option("controlagent", "--method", help="controlagent, expert, pidtune, zero-shot, "
                                "zero-shot-cot, few-shot, few-shot-cot, no-iteration, no-instruction, no-python, "
@@ -86,9 +89,10 @@ def run_command(
 
 
 @eval_app.command("report")
+@cli_command
 def report_command(
     runs: List[Path] = typer.Argument(..., help="One or more run directories."),
-    out: Optional[Path] = typer.Option(None, "--out", help="Markdown file (default: RUNDIR/report.md)."),
+    out: Optional[Path] = typer.Option(None, "--out", parser=out_file_arg, help="Markdown file (default: RUNDIR/report.md)."),
 ) -> None:
     """Write a markdown report (paper-style tables, plots beside it) for one or more runs."""
     from controleval.report import write_report
@@ -102,9 +106,10 @@ def report_command(
 
 
 @eval_app.command("compare")
+@cli_command
 def compare_command(
     runs: List[Path] = typer.Argument(..., help="Two or more run directories; differences are to the first."),
-    out: Optional[Path] = typer.Option(None, "--out", help="Also write the table to this file."),
+    out: Optional[Path] = typer.Option(None, "--out", parser=out_file_arg, help="Also write the table to this file."),
 ) -> None:
     """Per-type ASR of several runs side by side, with differences to the first."""
     from controleval.report import compare
@@ -117,7 +122,7 @@ def compare_command(
         _fail(str(exc))
         return
     if out is not None:
-        out.write_text(text, encoding="utf-8")
+        write_text(out, text)
     typer.echo(text)
 
 

@@ -29,6 +29,8 @@ from controlagent.agents.loop import (Answer, DesignContext, DesignResult, LoopO
 from controlagent.agents.specs import AGENTS
 from controlagent.analysis import evaluate
 from controlagent.errors import ControlAgentError
+from controlagent.limits import MAX_ITERATIONS
+from controlagent.llm.base import check_sampling
 from controlagent.memory import Attempt
 from controlagent.requirements import assess
 from controlagent.trace import TraceWriter
@@ -114,8 +116,9 @@ class RunConfig:
                 raise MethodError(f"method {method.name!r} uses no language model; drop {', '.join(given)}")
         if self.perturb and method.name != "expert":
             raise MethodError("perturbed first answers are a teacher option of --method expert")
-        if self.max_iter is not None and self.max_iter < 1:
-            raise MethodError(f"--max-iter must be at least 1, got {self.max_iter}")
+        if self.max_iter is not None and not 1 <= self.max_iter <= MAX_ITERATIONS:
+            raise MethodError(f"--max-iter must be within [1, {MAX_ITERATIONS}], got {self.max_iter}")
+        check_sampling(self.temperature, self.seed, self.max_tokens)
         return method
 
 

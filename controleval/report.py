@@ -13,6 +13,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Callable, Sequence
 
+from controlagent.outputs import check_out_file, prepare_dir, save_figure, write_text
 from controleval import metrics
 from controleval.methods import Row
 from controleval.metrics import HEADINGS, OVERALL, Stats
@@ -95,7 +96,7 @@ def plot_errors(run: RunData, path: Path) -> Path | None:
         ax.grid(alpha=0.3)
     axes[1].legend(fontsize=7, loc="best")
     fig.suptitle(f"{run.label}: mean normalised error per iteration")
-    fig.savefig(path, dpi=110)
+    save_figure(fig, path, dpi=110)
     plt.close(fig)
     return path
 
@@ -120,7 +121,7 @@ def plot_budget(run: RunData, path: Path) -> Path | None:
     ax.grid(alpha=0.3)
     ax.legend(fontsize=7, loc="lower right")
     ax.set_title(f"{run.label}: success vs budget")
-    fig.savefig(path, dpi=110)
+    save_figure(fig, path, dpi=110)
     plt.close(fig)
     return path
 
@@ -163,14 +164,15 @@ def write_report(run_dirs: Sequence[str | Path], out: str | Path | None = None) 
     """Write the markdown report (default ``RUNDIR/report.md``) and its PNG plots beside it."""
     runs = [load_run(p) for p in run_dirs]
     out = Path(out) if out is not None else runs[0].path / "report.md"
-    out.parent.mkdir(parents=True, exist_ok=True)
+    prepare_dir(out.parent)
+    check_out_file(out)
     plots: dict[str, list[tuple[str, Path]]] = {}
     for i, run in enumerate(runs):
         stem = f"{out.stem}_{_slug(run.path.name)}" + (f"_{i}" if len(runs) > 1 else "")
         made = [("errors", plot_errors(run, out.with_name(f"{stem}_errors.png"))),
                 ("ASR vs budget", plot_budget(run, out.with_name(f"{stem}_budget.png")))]
         plots[run.label] = [(cap, p) for cap, p in made if p is not None]
-    out.write_text(render(runs, plots), encoding="utf-8")
+    write_text(out, render(runs, plots))
     return out
 
 

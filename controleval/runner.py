@@ -24,6 +24,7 @@ settings, never on the worker count; only the order of lines does.
 from __future__ import annotations
 
 import concurrent.futures as cf
+import concurrent.futures.process  # noqa: F401 - cf.process.BrokenProcessPool below
 import dataclasses
 import datetime as _dt
 import errno
@@ -42,7 +43,9 @@ from pathlib import Path
 from typing import Any, Callable, Iterable, Mapping, Sequence, TextIO
 
 from controlagent.errors import ControlAgentError
+from controlagent.limits import MAX_JOBS, MAX_TRIALS, MAX_WORKERS
 from controlagent.llm.runtime import physical_cores
+from controlagent.outputs import OutputError, open_fd, prepare_dir, write_text
 from controleval.methods import Row, RunConfig, Solver
 from controleval.tasks import TASK_TYPES, Task, dumps_tasks, load_tasks
 
@@ -120,7 +123,7 @@ def _parse_rows(lines: Iterable[bytes], where: Path) -> dict[Key, Row]:
             continue
         try:
             row = Row.from_json(json.loads(line))
-        except (json.JSONDecodeError, UnicodeDecodeError, TypeError, AttributeError) as exc:
+        except (ValueError, TypeError, AttributeError, KeyError, RecursionError) as exc:
             msg = f"{where}: line {n} is not a result row ({exc}); move the file aside to start over"
             raise RunError(msg) from None
         rows.setdefault(row.key, row)
@@ -141,12 +144,16 @@ class ResultsFile:
 
     def __init__(self, path: Path):
         self.path = path
-        self.path.touch(exist_ok=True)
-        self._fd = os.open(self.path, os.O_RDWR | os.O_APPEND)
+        try:
+            self._fd = open_fd(self.path, os.O_RDWR | os.O_APPEND | os.O_CREAT)
+        except OutputError as exc:
+            raise RunError(f"{exc}; refusing to use this run directory") from None
 
     def recover(self) -> dict[Key, Row]:
         """Cut a torn last line off and return the rows already written."""
-        data = self.path.read_bytes()
+        with open(self._fd, "rb", closefd=False) as fh:
+            fh.seek(0)
+            data = fh.read()
         complete = data.rfind(b"\n") + 1
         if complete < len(data):
             os.ftruncate(self._fd, complete)
@@ -167,7 +174,10 @@ class ResultsFile:
 
 
 def _lock(run_dir: Path) -> int:
-    fd = os.open(run_dir / LOCK, os.O_RDWR | os.O_CREAT, 0o644)
+    try:
+        fd = open_fd(run_dir / LOCK, os.O_RDWR | os.O_CREAT)
+    except OutputError as exc:
+        raise RunError(f"{exc}; refusing to use this run directory") from None
     try:
         fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
     except OSError as exc:
@@ -254,20 +264,21 @@ def _now() -> str:
 
 
 def _write_json(path: Path, data: Mapping[str, Any]) -> None:
-    tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text(json.dumps(data, indent=2) + "\n", encoding="utf-8")
-    os.replace(tmp, path)
+    write_text(path, json.dumps(data, indent=2) + "\n")
 
 
 def read_manifest(run_dir: str | os.PathLike[str]) -> dict[str, Any]:
     """The manifest of a run directory (an error if it has none)."""
     path = Path(run_dir) / MANIFEST
+    if not path.is_file():
+        raise RunError(f"{run_dir}: no {MANIFEST} here; is this a run directory?")
     try:
-        return json.loads(path.read_text(encoding="utf-8"))
-    except FileNotFoundError:
-        raise RunError(f"{run_dir}: no {MANIFEST} here; is this a run directory?") from None
-    except json.JSONDecodeError as exc:
+        data = json.loads(path.read_text(encoding="utf-8"))
+    except (json.JSONDecodeError, UnicodeDecodeError, RecursionError) as exc:
         raise RunError(f"{path}: not valid JSON: {exc}") from None
+    if not isinstance(data, dict):
+        raise RunError(f"{path}: not a manifest (a JSON object)")
+    return data
 
 
 def _check_identity(old: Mapping[str, Any], new: Mapping[str, Any], run_dir: Path) -> None:
@@ -400,15 +411,21 @@ def run(
     progress
         Stream for the progress bar (None for silence).
     """
-    if trials < 1:
-        raise RunError(f"--trials must be at least 1, got {trials}")
-    if workers < 1:
-        raise RunError(f"--workers must be at least 1, got {workers}")
+    if not 1 <= trials <= MAX_TRIALS:
+        raise RunError(f"--trials must be within [1, {MAX_TRIALS}], got {trials}")
+    if not 1 <= workers <= MAX_WORKERS:
+        raise RunError(f"--workers must be within [1, {MAX_WORKERS}], got {workers}")
     task_set = tasks if isinstance(tasks, TaskSet) else TaskSet(dict(tasks), "in-memory")
     selected = select_tasks(task_set.tasks, types, limit)
+    n_jobs = trials * sum(len(v) for v in selected.values())
+    if n_jobs > MAX_JOBS:
+        raise RunError(f"{trials} trial(s) x {n_jobs // trials} task(s) = {n_jobs} jobs, more than the "
+                       f"{MAX_JOBS} one invocation may run; use fewer --trials or a --limit")
+    run_dir = prepare_dir(out_dir, "run directory")
+    links = [name for name in (MANIFEST, RESULTS, LOCK, TRACES) if (run_dir / name).is_symlink()]
+    if links:
+        raise RunError(f"{run_dir}: {', '.join(links)} is a symlink; a run directory holds only its own files")
     backend = describe_backend(config)
-    run_dir = Path(out_dir)
-    run_dir.mkdir(parents=True, exist_ok=True)
     lock = _lock(run_dir)
     try:
         manifest = build_manifest(config, task_set, selected, backend)
@@ -423,6 +440,8 @@ def run(
                                 {"argv": list(command) if command else None, "started": _now(), "trials": trials,
                                  "types": list(selected), "limit": limit, "workers": workers}]
         _write_json(run_dir / MANIFEST, manifest)
+        if (run_dir / TRACES).exists() and not (run_dir / TRACES).is_dir():
+            raise RunError(f"{run_dir / TRACES} is not a directory")
         (run_dir / TRACES).mkdir(exist_ok=True)
         for stale in (run_dir / TRACES).glob("*.part"):
             stale.unlink(missing_ok=True)

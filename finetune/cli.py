@@ -11,6 +11,7 @@ from typing import List, Optional
 
 import typer
 
+from controlagent.cli_errors import cli_command
 from controlagent.errors import ControlAgentError
 
 finetune_app = typer.Typer(help="Fine-tune small local models with LoRA on the expert's design traces.",
@@ -23,6 +24,7 @@ def _fail(exc: Exception) -> None:
 
 
 @finetune_app.command("teacher")
+@cli_command
 def teacher_command(
     seeds: str = typer.Option(..., "--seeds", help="Comma-separated task-generator seeds, e.g. 1000,1001 (never 0, the evaluation set)."),
     out: Path = typer.Option(..., "--out", help="Folder for one run directory per seed."),
@@ -50,6 +52,7 @@ def teacher_command(
 
 
 @finetune_app.command("data")
+@cli_command
 def data_command(
     runs: List[Path] = typer.Argument(..., help="Run directories (or trace files) to read."),
     out: Path = typer.Option(..., "--out", help="Dataset folder (datasets save_to_disk) plus stats.json."),
@@ -68,6 +71,7 @@ def data_command(
 
 
 @finetune_app.command("train")
+@cli_command
 def train_command(
     config: Path = typer.Option(..., "--config", help="Recipe TOML."),
     max_steps: Optional[int] = typer.Option(None, "--max-steps", help="Override the recipe's step count."),
@@ -92,6 +96,7 @@ def train_command(
 
 
 @finetune_app.command("export")
+@cli_command
 def export_command(
     checkpoint: Path = typer.Argument(..., help="A checkpoint folder (…/final or …/checkpoint-N)."),
     out: Path = typer.Option(..., "--out", help="The GGUF adapter file to write."),
@@ -115,6 +120,7 @@ def export_command(
 
 
 @finetune_app.command("eval")
+@cli_command
 def eval_command(
     out: Path = typer.Option(..., "--out", help="Folder for the runs (base/, adapter/, ...) and compare.md."),
     adapter: str = typer.Option("controlagent-smollm2-135m", "--adapter", help="Adapter: registry name or GGUF path."),

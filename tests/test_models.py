@@ -147,7 +147,7 @@ def test_user_errors_are_one_line_without_traceback(isolated_home: Path, argumen
     text = isolated_home / "f.txt"
     text.write_text("hello")
     result = runner.invoke(app, [a.format(gguf=gguf, text=text) for a in arguments])
-    assert result.exit_code == 1
+    assert result.exit_code == 2
     assert message in result.output
     assert "Traceback" not in result.output
     assert isinstance(result.exception, SystemExit)

@@ -16,6 +16,7 @@ from collections.abc import Callable, Mapping, Sequence
 from dataclasses import asdict, dataclass, field
 from typing import Any, TypedDict
 
+from controlagent.limits import MAX_ANSWER_TOKENS
 from controlagent.llm.errors import LLMError
 from controlagent.llm.schema import JsonSchema, check_schema, parse_answer, validate
 
@@ -223,13 +224,18 @@ class ChatBackend(ABC):
         temperature = self.defaults.temperature if temperature is None else temperature
         seed = self.defaults.seed if seed is None else seed
         max_tokens = self.defaults.max_tokens if max_tokens is None else max_tokens
-        if not 0.0 <= temperature <= 5.0:
-            raise LLMError(f"temperature must be within [0, 5], got {temperature}")
-        if not 0 <= seed < 2**32 - 1:
-            raise LLMError(f"seed must be within [0, 2**32 - 2], got {seed}")
-        if max_tokens < 1:
-            raise LLMError(f"max_tokens must be positive, got {max_tokens}")
+        check_sampling(temperature, seed, max_tokens)
         return ChatRequest(turns, schema, float(temperature), int(seed), int(max_tokens))
+
+
+def check_sampling(temperature: float | None = None, seed: int | None = None, max_tokens: int | None = None) -> None:
+    """Refuse sampling settings out of range (None: not given); raises :class:`LLMError`."""
+    if temperature is not None and not (isinstance(temperature, (int, float)) and 0.0 <= temperature <= 5.0):
+        raise LLMError(f"temperature must be a number within [0, 5], got {temperature}")
+    if seed is not None and not 0 <= seed < 2**32 - 1:
+        raise LLMError(f"seed must be within [0, 2**32 - 2], got {seed}")
+    if max_tokens is not None and not 1 <= max_tokens <= MAX_ANSWER_TOKENS:
+        raise LLMError(f"max_tokens must be within [1, {MAX_ANSWER_TOKENS}], got {max_tokens}")
 
 
 def _message(message: Mapping[str, Any], index: int) -> Message:
