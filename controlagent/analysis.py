@@ -26,6 +26,7 @@
 from __future__ import annotations
 
 import cmath
+import functools
 import math
 from dataclasses import dataclass, field
 from typing import Any
@@ -34,6 +35,8 @@ import numpy as np
 from scipy.optimize import brentq
 from threadpoolctl import threadpool_limits
 
+from controlagent.errors import ControlAgentError, EvaluationError
+from controlagent.limits import MAX_DELAY_TURNS
 from controlagent.loopshape import Controller
 from controlagent.plant import Plant, _trim
 
@@ -318,6 +321,19 @@ def phase_crossovers(loop: _Loop, w0: float, lo: float, hi: float) -> list[float
     return _dedupe(found)
 
 
+def _check_delay_turns(w_tau: float, what: str) -> None:
+    """Refuse a delay x frequency product whose phase wraps more than MAX_DELAY_TURNS times.
+
+    This also bounds the exact stability count: the delay only turns the phase of
+    ``den + num e^{-s tau}`` where the loop gain is near 1 or above, below the range checked.
+    """
+    turns = w_tau / (2 * math.pi)
+    if not turns <= MAX_DELAY_TURNS:
+        raise EvaluationError(f"the delay turns the phase {turns:.3g} times over the range that {what} needs, "
+                              f"more than the {MAX_DELAY_TURNS} the evaluator follows; the loop is far too fast "
+                              "for its delay")
+
+
 def _dedupe(ws: list[float], rtol: float = 1e-7) -> list[float]:
     out: list[float] = []
     for w in sorted(ws):
@@ -343,6 +359,7 @@ def margins(loop: _Loop, extra_freqs: list[float] | None = None) -> dict[str, An
         pm, wc = _INF, None
     if loop.delay:
         hi = max(10 * max(wcs, default=w0), 10 * w0)
+        _check_delay_turns(hi * loop.delay, "the phase crossovers")
     wpcs = phase_crossovers(loop, w0, lo, hi)
     gm, wpc, gm_low = _INF, None, -_INF
     for w in wpcs:
@@ -564,6 +581,24 @@ def closed_loop(plant: Plant, controller: Controller, pade_order: int = 5) -> tu
     return n, _clean(char), model
 
 
+def _guarded(fn):  # type: ignore[no-untyped-def]
+    """Report a numerical breakdown of the evaluator as an :class:`EvaluationError`."""
+
+    @functools.wraps(fn)
+    def wrapper(*args: Any, **kwargs: Any) -> Any:
+        try:
+            with np.errstate(all="ignore"):
+                return fn(*args, **kwargs)
+        except ControlAgentError:
+            raise
+        except (ArithmeticError, ValueError, np.linalg.LinAlgError) as exc:
+            raise EvaluationError(f"the loop cannot be evaluated numerically ({type(exc).__name__}: {exc}); "
+                                  "its coefficients span too many orders of magnitude") from None
+
+    return wrapper
+
+
+@_guarded
 def evaluate(
     plant: Plant, controller: Controller, pade_order: int = 5, stability_margin: float = 0.0
 ) -> Performance:

@@ -22,3 +22,7 @@ class ControllerError(ControlAgentError):
 
 class RequirementsError(ControlAgentError):
     """A requirement set is contradictory or impossible."""
+
+
+class EvaluationError(ControlAgentError):
+    """A loop the evaluator cannot measure within its limits (numerically or in time)."""

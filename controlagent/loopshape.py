@@ -23,6 +23,7 @@ from typing import Any, Sequence
 import numpy as np
 
 from controlagent.errors import ControllerError
+from controlagent.limits import MAX_BETA, MAX_DEGREE, MAX_OMEGA, MIN_OMEGA
 from controlagent.plant import Plant, _check_coeffs, _trim, poly_to_str
 
 #: Agents whose structure includes the lead term (SPEC §2).
@@ -53,6 +54,8 @@ class Controller:
             raise ControllerError(
                 f"improper controller: numerator degree {n.size - 1} exceeds denominator degree {d.size - 1}"
             )
+        if d.size - 1 > MAX_DEGREE:
+            raise ControllerError(f"controller denominator degree {d.size - 1} is above the limit of {MAX_DEGREE}")
         return cls(tuple(float(x) for x in n), tuple(float(x) for x in d))
 
     def response(self, w: np.ndarray | float) -> np.ndarray:
@@ -106,10 +109,14 @@ def loop_shaping(
             raise ControllerError(f"{name} = {v!r} is not a finite number")
     if omega_l <= 0:
         raise ControllerError(f"omega_L must be positive, got {omega_l:g}")
+    if not MIN_OMEGA <= omega_l <= MAX_OMEGA:
+        raise ControllerError(f"omega_L = {omega_l:g} is outside [{MIN_OMEGA:g}, {MAX_OMEGA:g}] rad/s")
     if beta_b < 0:
         raise ControllerError(f"beta_b must be >= 0, got {beta_b:g}")
     if beta_l is not None and beta_l < 1:
         raise ControllerError(f"beta_l must be >= 1, got {beta_l:g}")
+    if max(beta_b, beta_l or 0.0) > MAX_BETA:
+        raise ControllerError(f"beta_b and beta_l must be at most {MAX_BETA:g}")
     g = abs(complex(np.polyval(plant.num, 1j * omega_l) / np.polyval(plant.den, 1j * omega_l)))
     if not math.isfinite(g) or g == 0:
         raise ControllerError(f"|G(j{omega_l:g})| is {g:g}: omega_L sits on a plant pole or zero")

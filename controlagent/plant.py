@@ -24,6 +24,7 @@ from typing import Any, Iterable, Sequence
 import numpy as np
 
 from controlagent.errors import PlantError
+from controlagent.limits import MAX_COEFF, MAX_DEGREE, MAX_DELAY, MAX_NESTING, MAX_PLANT_TEXT, MIN_COEFF
 
 #: Agent numbers and the plant class each one designs for (SPEC §1).
 AGENT_CLASSES: dict[int, str] = {
@@ -56,6 +57,18 @@ def _check_coeffs(name: str, values: Iterable[Any]) -> np.ndarray:
     return np.asarray(out, dtype=float)
 
 
+def check_magnitudes(num: np.ndarray, den: np.ndarray, error: type[Exception]) -> None:
+    """Refuse coefficients (denominator monic) outside [MIN_COEFF, MAX_COEFF] in magnitude."""
+    for name, values in (("numerator", num), ("denominator", den)):
+        mags = np.abs(values[values != 0])
+        if mags.size and mags.max() > MAX_COEFF:
+            raise error(f"a {name} coefficient is {mags.max():.3g} (denominator monic), above the "
+                        f"{MAX_COEFF:g} limit; rescale time or gain")
+        if mags.size and mags.min() < MIN_COEFF:
+            raise error(f"a {name} coefficient is {mags.min():.3g} (denominator monic), below the "
+                        f"{MIN_COEFF:g} limit; drop it or rescale time or gain")
+
+
 @dataclass(frozen=True)
 class Plant:
     """A SISO plant ``num(s)/den(s) * exp(-delay s)`` with a monic denominator.
@@ -84,6 +97,10 @@ class Plant:
             raise PlantError(f"delay {delay!r} is not finite")
         if delay < 0:
             raise PlantError(f"negative delay {delay:g} s: a plant cannot respond before its input")
+        if delay > MAX_DELAY:
+            raise PlantError(f"delay {delay:g} s is longer than the {MAX_DELAY:g} s limit")
+        if d.size - 1 > MAX_DEGREE:
+            raise PlantError(f"denominator degree {d.size - 1} is above the limit of {MAX_DEGREE}")
         if n.size > d.size:
             raise PlantError(
                 f"improper plant: numerator degree {n.size - 1} exceeds denominator degree {d.size - 1}"
@@ -94,6 +111,7 @@ class Plant:
         n, d = n / lead, d / lead
         if not (np.all(np.isfinite(n)) and np.all(np.isfinite(d))):
             raise PlantError("coefficients overflow when the denominator is made monic")
+        check_magnitudes(n, d, PlantError)
         return cls(tuple(float(x) for x in n), tuple(float(x) for x in d), delay)
 
     @property
@@ -225,6 +243,7 @@ class _Parser:
         self.toks = _tokenize(text)
         self.i = 0
         self.open_parens: list[int] = []
+        self.depth = 0
 
     @property
     def tok(self) -> _Tok:
@@ -237,7 +256,8 @@ class _Parser:
 
     def error(self, msg: str, col: int | None = None, detail: str = "") -> PlantError:
         where = col if col is not None else self.tok.col
-        return PlantError(f"{msg} at column {where}{': ' + detail if detail else ''} (in {self.text!r})")
+        text = self.text if len(self.text) <= 80 else self.text[:77] + "..."
+        return PlantError(f"{msg} at column {where}{': ' + detail if detail else ''} (in {text!r})")
 
     def end_col(self) -> int:
         """Column of the last non-blank character (where an unfinished input stops)."""
@@ -281,8 +301,28 @@ class _Parser:
                 if not np.any(rhs.num):
                     raise self.error("division by zero", op.col)
                 value = _Rat(np.polymul(value.num, rhs.den), np.polymul(value.den, rhs.num), value.delay - rhs.delay)
+            value = self.bounded(_Rat(_trim(value.num), _trim(value.den), value.delay), op.col)
+
+    def nested(self) -> None:
+        """Count one level of nesting; refuse input nested beyond the limit."""
+        self.depth += 1
+        if self.depth > 2 * MAX_NESTING:
+            raise self.error(f"the expression is nested more than {MAX_NESTING} levels deep")
+
+    def bounded(self, value: _Rat, col: int) -> _Rat:
+        """``value``, unless a polynomial in it is of a degree above the limit."""
+        if max(value.num.size, value.den.size) - 1 > MAX_DEGREE:
+            raise self.error(f"a polynomial of degree above {MAX_DEGREE} (the limit)", col)
+        return value
 
     def unary(self) -> _Rat:
+        self.nested()
+        try:
+            return self._unary()
+        finally:
+            self.depth -= 1
+
+    def _unary(self) -> _Rat:
         if self.tok.text in ("+", "-"):
             op = self.advance()
             value = self.unary()
@@ -315,10 +355,18 @@ class _Parser:
             rn, rd = np.array([1.0]), np.array([1.0])
             for _ in range(abs(n)):
                 rn, rd = np.polymul(rn, num), np.polymul(rd, den)
+                self.bounded(_Rat(_trim(rn), _trim(rd)), exp_col)
             return _Rat(rn, rd, base.delay * n)
         return base
 
     def atom(self) -> _Rat:
+        self.nested()
+        try:
+            return self._atom()
+        finally:
+            self.depth -= 1
+
+    def _atom(self) -> _Rat:
         t = self.tok
         if t.kind == "num":
             self.advance()
@@ -372,7 +420,7 @@ class _Parser:
             raise self.error("a delay must multiply the whole transfer function; cannot add terms with different delays", col)
         bn = -b.num if subtract else b.num
         num = np.polyadd(np.polymul(a.num, b.den), np.polymul(bn, a.den))
-        return _Rat(num, np.polymul(a.den, b.den), a.delay)
+        return self.bounded(_Rat(_trim(num), _trim(np.polymul(a.den, b.den)), a.delay), col)
 
     def exponential(self, arg: _Rat, col: int) -> _Rat:
         """exp(c - tau*s): a gain exp(c) times a delay tau; anything else is rejected."""
@@ -463,11 +511,15 @@ def parse_plant(text: str) -> Plant:
     stripped = text.strip()
     if not stripped:
         raise PlantError("empty plant description")
+    if len(stripped) > MAX_PLANT_TEXT:
+        raise PlantError(f"the plant description has {len(stripped)} characters, more than the {MAX_PLANT_TEXT} limit")
     if stripped.startswith("{"):
         try:
             obj = json.loads(stripped)
         except json.JSONDecodeError as exc:
             raise PlantError(f"invalid JSON plant: {exc.msg} at column {exc.colno}") from None
+        except RecursionError:
+            raise PlantError("invalid JSON plant: nested too deeply") from None
         return plant_from_mapping(obj)
     if _KEYED.match(stripped):
         return _parse_keyed(stripped)

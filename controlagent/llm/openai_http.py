@@ -1,4 +1,4 @@
-"""OpenAI-compatible HTTP chat backend (stdlib ``urllib``), for llama.cpp servers and others.
+"""OpenAI-compatible HTTP chat backend (stdlib ``http.client``), for llama.cpp servers and others.
 
 The API key is read from the environment variable *named* in the config at each request
 and is never stored on the backend, so it cannot appear in a repr, a trace, a log line
@@ -19,19 +19,21 @@ Whatever the server was asked, the answer is parsed and validated here.
 
 from __future__ import annotations
 
+import contextlib
 import http.client
 import json
 import logging
 import os
+import socket
+import threading
 import time
-import urllib.error
 import urllib.parse
-import urllib.request
 from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
 
 from controlagent.config import ConfigError
+from controlagent.limits import MAX_ANSWER_CHARS, MAX_REPLY_BYTES, MAX_TOKENS_REPORTED
 from controlagent.llm.base import ChatBackend, ChatDefaults, ChatRequest, Completion, TraceSink
 from controlagent.llm.errors import BackendError
 from controlagent.llm.grammar import schema_to_gbnf
@@ -74,7 +76,7 @@ class OpenAIHttpBackend(ChatBackend):
     api_key_env
         Name of the environment variable holding the API key; None sends no key.
     timeout_s
-        Timeout of each HTTP attempt.
+        Total deadline of each HTTP attempt (connect, send, every byte of the reply).
     retries
         Extra attempts after a 408/429/5xx reply, a timeout or a connection error.
     backoff_s, max_backoff_s
@@ -211,25 +213,23 @@ class OpenAIHttpBackend(ChatBackend):
         reason = ""
         for attempt in range(attempts):
             logger.debug("POST %s attempt %d/%d", _safe_url(self.endpoint), attempt + 1, attempts)
-            request = urllib.request.Request(self.endpoint, data=data, headers=self._headers(), method="POST")
             retry_after: float | None = None
             try:
-                with urllib.request.urlopen(request, timeout=self.timeout_s) as response:
-                    raw = response.read()
-            except urllib.error.HTTPError as exc:
-                failure = _HttpFailure(exc.code, self._redact(_error_text(exc)))
-                if exc.code not in RETRY_STATUSES or failure.refused_format:
-                    return failure
-                reason = f"HTTP {exc.code}: {failure.message}"
-                retry_after = _retry_after(exc.headers.get("Retry-After") if exc.headers else None)
-            except (urllib.error.URLError, TimeoutError, ConnectionError, http.client.HTTPException) as exc:
-                reason = self._redact(str(getattr(exc, "reason", exc)) or type(exc).__name__)
+                status, headers, raw = self._send(data, self._headers())
+            except (TimeoutError, OSError, http.client.HTTPException) as exc:
+                reason = self._redact(str(exc) or type(exc).__name__)
             else:
-                try:
-                    reply = json.loads(raw)
-                except ValueError:
-                    reply = {"_invalid_body": self._redact(raw[:200].decode("utf-8", "replace"))}
-                return reply if isinstance(reply, dict) else {"_invalid_body": "not a JSON object"}
+                if 300 <= status < 400:
+                    return _HttpFailure(status, "a redirect, not followed: the API key is sent to the configured "
+                                                "base URL only")
+                if status >= 400 or status < 200:
+                    failure = _HttpFailure(status, self._redact(_error_text(raw)))
+                    if status not in RETRY_STATUSES or failure.refused_format:
+                        return failure
+                    reason = f"HTTP {status}: {failure.message}"
+                    retry_after = _retry_after(headers.get("Retry-After"))
+                else:
+                    return self._parse_body(raw)
             if attempt + 1 < attempts:
                 delay = min(self.max_backoff_s, retry_after if retry_after is not None else self.backoff_s * 2**attempt)
                 logger.warning(
@@ -243,28 +243,110 @@ class OpenAIHttpBackend(ChatBackend):
                 self._sleep(delay)
         raise BackendError(f"{_safe_url(self.endpoint)} failed after {attempts} attempt(s): {reason}")
 
-    def _completion(self, reply: dict[str, Any]) -> Completion:
-        """Read a chat completions reply; a malformed one becomes an ``error`` completion."""
-        usage = reply.get("usage") or {}
-        model = str(reply.get("model") or self.model_id)
+    def _send(self, data: bytes, headers: dict[str, str]) -> tuple[int, http.client.HTTPMessage, bytes]:
+        """One POST to the endpoint itself, within a total deadline of ``timeout_s``.
+
+        No redirect is followed and no proxy is used, so the key goes to the base URL's
+        host and port only. A watchdog shuts the socket at the deadline, so a server
+        that drips its reply cannot hold the call longer. The body is read up to
+        ``MAX_REPLY_BYTES`` (the rest is dropped and the reply reported as malformed).
+        """
+        parts = urllib.parse.urlsplit(self.endpoint)
+        kind = http.client.HTTPSConnection if parts.scheme == "https" else http.client.HTTPConnection
+        conn = kind(parts.hostname or "", parts.port, timeout=self.timeout_s)
+        expired = threading.Event()
+
+        def expire() -> None:
+            expired.set()
+            sock = conn.sock
+            if sock is not None:
+                with contextlib.suppress(OSError):
+                    sock.shutdown(socket.SHUT_RDWR)
+
+        timer = threading.Timer(self.timeout_s, expire)
+        timer.daemon = True
+        timer.start()
         try:
-            choice = reply["choices"][0]
-            text = choice["message"]["content"] or ""
-        except (KeyError, IndexError, TypeError):
-            detail = reply.get("_invalid_body") or "no choices[0].message.content"
-            return Completion("", "error", 0, 0, model, error=f"malformed server reply: {detail}")
-        finish = choice.get("finish_reason") or "stop"
-        error = None if finish in ("stop", "length") else f"server finish_reason {finish!r}"
-        details = usage.get("prompt_tokens_details") or {}
+            path = (parts.path or "/") + (f"?{parts.query}" if parts.query else "")
+            conn.request("POST", path, body=data, headers=headers)
+            response = conn.getresponse()
+            chunks: list[bytes] = []
+            size = 0
+            while size <= MAX_REPLY_BYTES and (chunk := response.read1(65536)):
+                chunks.append(chunk)
+                size += len(chunk)
+            if expired.is_set():
+                raise TimeoutError
+            return response.status, response.headers, b"".join(chunks)[: MAX_REPLY_BYTES + 1]
+        except (OSError, http.client.HTTPException):
+            if expired.is_set():
+                raise TimeoutError(f"no complete reply within {self.timeout_s:g} s") from None
+            raise
+        finally:
+            timer.cancel()
+            conn.close()
+
+    def _parse_body(self, raw: bytes) -> dict[str, Any]:
+        """The JSON object of a 2xx reply, with the key masked in every string of it."""
+        if len(raw) > MAX_REPLY_BYTES:
+            return {"_invalid_body": f"a reply of more than {MAX_REPLY_BYTES} bytes"}
+        try:
+            reply = json.loads(raw)
+        except (ValueError, RecursionError):
+            return {"_invalid_body": self._redact(raw[:200].decode("utf-8", "replace"))}
+        if not isinstance(reply, dict):
+            return {"_invalid_body": "not a JSON object"}
+        return self._redact_tree(reply)
+
+    def _completion(self, reply: dict[str, Any]) -> Completion:
+        """Read a chat completions reply; any malformed field makes it an ``error`` completion."""
+        model = reply.get("model")
+        model = model[:200] if isinstance(model, str) and model else self.model_id
+        try:
+            if "_invalid_body" in reply:
+                raise _Malformed(str(reply["_invalid_body"]))
+            choices = reply.get("choices")
+            if not isinstance(choices, list) or not choices or not isinstance(choices[0], dict):
+                raise _Malformed("no choices[0].message.content")
+            choice = choices[0]
+            message = choice.get("message")
+            if not isinstance(message, dict):
+                raise _Malformed("choices[0].message is not an object")
+            text = message.get("content")
+            text = "" if text is None else text
+            if not isinstance(text, str):
+                raise _Malformed(f"choices[0].message.content is a {type(text).__name__}, not a string")
+            if len(text) > MAX_ANSWER_CHARS:
+                raise _Malformed(f"an answer of {len(text)} characters, more than {MAX_ANSWER_CHARS}")
+            finish = choice.get("finish_reason") or "stop"
+            if not isinstance(finish, str):
+                raise _Malformed("choices[0].finish_reason is not a string")
+            usage = _field_object(reply, "usage")
+            details = _field_object(usage, "prompt_tokens_details")
+            prompt, completion = _count(usage, "prompt_tokens"), _count(usage, "completion_tokens")
+            cached = _count(details, "cached_tokens")
+        except _Malformed as exc:
+            return Completion("", "error", 0, 0, model, error=f"malformed server reply: {exc}")
+        error = None if finish in ("stop", "length") else f"server finish_reason {finish[:40]!r}"
         return Completion(
             text=text,
             finish_reason=finish if error is None else "error",
-            prompt_tokens=int(usage.get("prompt_tokens") or 0),
-            completion_tokens=int(usage.get("completion_tokens") or 0),
+            prompt_tokens=prompt,
+            completion_tokens=completion,
             model=model,
             error=error,
-            cached_tokens=int(details.get("cached_tokens") or 0),
+            cached_tokens=cached,
         )
+
+    def _redact_tree(self, value: Any) -> Any:
+        """`value` (parsed JSON) with the key masked in every string, keys included."""
+        if isinstance(value, str):
+            return self._redact(value)
+        if isinstance(value, list):
+            return [self._redact_tree(v) for v in value]
+        if isinstance(value, dict):
+            return {self._redact(str(k)): self._redact_tree(v) for k, v in value.items()}
+        return value
 
     def _redact(self, text: str) -> str:
         """`text` with the API key (if any is set) masked."""
@@ -272,21 +354,44 @@ class OpenAIHttpBackend(ChatBackend):
         return text.replace(key, MASK) if len(key) >= 4 else text
 
 
-def _error_text(exc: urllib.error.HTTPError) -> str:
+class _Malformed(Exception):
+    """A field of a server reply that is missing or of the wrong type or size."""
+
+
+def _field_object(obj: dict[str, Any], key: str) -> dict[str, Any]:
+    """``obj[key]`` when it is an object; {} when absent or null."""
+    value = obj.get(key)
+    if value is None:
+        return {}
+    if not isinstance(value, dict):
+        raise _Malformed(f"{key} is a {type(value).__name__}, not an object")
+    return value
+
+
+def _count(obj: dict[str, Any], key: str) -> int:
+    """A token count: a whole number within [0, MAX_TOKENS_REPORTED]; 0 when absent."""
+    value = obj.get(key)
+    if value is None:
+        return 0
+    if isinstance(value, bool) or not isinstance(value, (int, float)):
+        raise _Malformed(f"{key} is a {type(value).__name__}, not a number")
+    if not (0 <= value <= MAX_TOKENS_REPORTED and float(value).is_integer()):
+        raise _Malformed(f"{key} = {value!r} is not a token count")
+    return int(value)
+
+
+def _error_text(body: bytes) -> str:
     """The server's error message from an HTTP error reply, shortened."""
-    try:
-        raw = exc.read()[:2000].decode("utf-8", "replace")
-    except OSError:
-        raw = ""
+    raw = body[:2000].decode("utf-8", "replace")
     try:
         data = json.loads(raw)
         message = data.get("error", data) if isinstance(data, dict) else data
         if isinstance(message, dict):
             message = message.get("message", message)
         raw = message if isinstance(message, str) else json.dumps(message)
-    except ValueError:
+    except (ValueError, RecursionError):
         pass
-    return (raw.strip() or exc.reason or "no message")[:300]
+    return (str(raw).strip() or "no message")[:300]
 
 
 def _retry_after(value: str | None) -> float | None:
