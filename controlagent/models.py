@@ -99,6 +99,7 @@ class ResolvedModel:
     context_length: int | None = None
     kind: str = "model"
     base: str | None = None
+    sha256: str | None = None
 
 
 def load_registry(user_file: str | Path | None = None) -> Registry:
@@ -222,7 +223,8 @@ def locate(entry: ModelEntry) -> Path | None:
 def status(entry: ModelEntry) -> str:
     """A one-word state for listings, without hashing anything.
 
-    ``verified`` (hash checked and file unchanged since), ``present`` (not yet checked),
+    ``verified`` (hash checked and file unchanged since, by size, mtime and ctime; loading
+    hashes the file again once per process all the same), ``present`` (not yet checked),
     ``assemble`` (chunks installed, assembled on first use), ``missing`` (file or
     package absent) or ``changed`` (size differs from the registry).
     """
@@ -265,9 +267,11 @@ def ensure_file(entry: ModelEntry, *, force: bool = False) -> Path:
 def verify_file(
     path: Path, sha256: str, size: int | None = None, *, label: str | None = None, force: bool = False
 ) -> None:
-    """Check `path` against an expected size and sha256, using the remembered checks.
+    """Check `path` against an expected size and sha256.
 
-    `force` ignores the remembered checks and hashes the file again.
+    The file is hashed on its first check in each process (a file hashed earlier in
+    this process is trusted while its inode, size, mtime and ctime are unchanged); the
+    record in the cache folder only feeds ``models list``. `force` hashes again.
 
     Raises
     ------
@@ -281,10 +285,11 @@ def verify_file(
             f"model {name!r}: {path} has {actual_size} bytes but the registry expects {size}; "
             "the file is corrupted or was replaced, refusing to load it"
         )
-    if not force and _remembered(path, sha256):
+    if not force and _hashed_here.get(_identity(path)) == sha256:
         return
-    digest = sha256_file(path)
+    digest = file_sha256(path, force=True)
     if digest != sha256:
+        _forget(path)
         raise ModelError(
             f"model {name!r}: sha256 of {path} is {digest}, the registry expects {sha256}; "
             "the file is corrupted or was replaced, refusing to load it"
@@ -302,6 +307,21 @@ def sha256_file(path: Path) -> str:
 
 
 _record_lock = threading.Lock()
+#: sha256 of the files hashed in this process, by :func:`_identity`.
+_hashed_here: dict[tuple[Any, ...], str] = {}
+
+
+def _identity(path: Path) -> tuple[Any, ...]:
+    info = path.stat()
+    return (str(path.resolve()), info.st_dev, info.st_ino, info.st_size, info.st_mtime_ns, info.st_ctime_ns)
+
+
+def file_sha256(path: Path, *, force: bool = False) -> str:
+    """The sha256 of `path`, hashed once per process while the file is unchanged."""
+    key = _identity(path)
+    if force or key not in _hashed_here:
+        _hashed_here[key] = sha256_file(path)
+    return _hashed_here[key]
 
 
 def _record_file() -> Path:
@@ -310,7 +330,7 @@ def _record_file() -> Path:
 
 def _fingerprint(path: Path) -> dict[str, Any]:
     info = path.stat()
-    return {"size": info.st_size, "mtime_ns": info.st_mtime_ns}
+    return {"size": info.st_size, "mtime_ns": info.st_mtime_ns, "ctime_ns": info.st_ctime_ns}
 
 
 def _read_record() -> dict[str, Any]:
@@ -329,9 +349,26 @@ def _remembered(path: Path, sha256: str) -> bool:
 
 def _remember(path: Path, sha256: str) -> None:
     """Record a successful hash check of `path` (best effort: a read-only cache is fine)."""
+    _hashed_here[_identity(path)] = sha256
+    _update_record(str(path.resolve()), {**_fingerprint(path), "sha256": sha256})
+
+
+def _forget(path: Path) -> None:
+    """Drop every record of `path` after a failed check."""
+    for key in [k for k in _hashed_here if k[0] == str(path.resolve())]:
+        del _hashed_here[key]
+    _update_record(str(path.resolve()), None)
+
+
+def _update_record(key: str, value: dict[str, Any] | None) -> None:
     with _record_lock:
         record = _read_record()
-        record[str(path.resolve())] = {**_fingerprint(path), "sha256": sha256}
+        if value is None:
+            if key not in record:
+                return
+            del record[key]
+        else:
+            record[key] = value
         target = _record_file()
         try:
             target.parent.mkdir(parents=True, exist_ok=True)
@@ -406,11 +443,19 @@ def resolve_model(name_or_path: str | Path | None, registry: Registry | None = N
             context_length=entry.context_length,
             kind=entry.kind,
             base=entry.base,
+            sha256=entry.sha256,
         )
     path = Path(key).expanduser()
     if path.is_file():
         _check_gguf(path)
-        return ResolvedModel(name=path.stem, path=path.resolve(), chat_template=None)
+        path = path.resolve()
+        for entry in registry.entries.values():
+            located = locate(entry)
+            if located is not None and located.is_file() and located.resolve() == path:
+                return resolve_model(entry.name, registry)
+        digest = file_sha256(path)
+        logger.info("model file %s (not registered): sha256 %s", path, digest)
+        return ResolvedModel(name=path.stem, path=path, chat_template=None, sha256=digest)
     raise ModelError(f"{key!r} is neither a registered model ({', '.join(sorted(registry.entries))}) nor a GGUF file")
 
 

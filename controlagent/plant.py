@@ -304,9 +304,9 @@ class _Parser:
             value = self.bounded(_Rat(_trim(value.num), _trim(value.den), value.delay), op.col)
 
     def nested(self) -> None:
-        """Count one level of nesting; refuse input nested beyond the limit."""
+        """Count one level of nesting (a group, a sign, an ``e^``); refuse more than the limit."""
         self.depth += 1
-        if self.depth > 2 * MAX_NESTING:
+        if self.depth > MAX_NESTING + 1:  # the innermost term counts one
             raise self.error(f"the expression is nested more than {MAX_NESTING} levels deep")
 
     def bounded(self, value: _Rat, col: int) -> _Rat:
@@ -316,16 +316,13 @@ class _Parser:
         return value
 
     def unary(self) -> _Rat:
-        self.nested()
-        try:
-            return self._unary()
-        finally:
-            self.depth -= 1
-
-    def _unary(self) -> _Rat:
         if self.tok.text in ("+", "-"):
             op = self.advance()
-            value = self.unary()
+            self.nested()
+            try:
+                value = self.unary()
+            finally:
+                self.depth -= 1
             return _Rat(-value.num, value.den, value.delay) if op.text == "-" else value
         return self.power()
 

@@ -201,10 +201,10 @@ def _versions() -> dict[str, str]:
 
 
 def _file_entry(name: str, path: Path) -> dict[str, str]:
-    from controlagent.models import load_registry, sha256_file
+    from controlagent.models import file_sha256, load_registry
 
     entry = load_registry().entries.get(name)
-    return {"name": name, "path": str(path), "sha256": entry.sha256 if entry is not None else sha256_file(path)}
+    return {"name": name, "path": str(path), "sha256": entry.sha256 if entry is not None else file_sha256(path)}
 
 
 def describe_backend(config: RunConfig) -> dict[str, Any]:

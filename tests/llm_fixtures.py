@@ -90,12 +90,14 @@ def isolated_home(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> Path:
 
 
 @pytest.fixture(scope="session")
-def local_backend(llm_dirs: Path) -> Any:
+def local_backend(llm_dirs: Path) -> Iterator[Any]:
     """The bare embedded model (no adapter), loaded in-process once for the session."""
     needs_llama_cpp()
     from controlagent.llm.llamacpp import LlamaCppBackend
 
-    return LlamaCppBackend(SMOLLM2, n_ctx=2048, adapter="none")
+    backend = LlamaCppBackend(SMOLLM2, n_ctx=2048, adapter="none")
+    yield backend
+    backend.close()
 
 
 @dataclass

@@ -10,6 +10,7 @@ llama_cpp is imported when a backend is first made, never at ``controlagent --he
 
 from __future__ import annotations
 
+import atexit
 import threading
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
@@ -130,6 +131,10 @@ def release_models() -> None:
         if _cached is not None:
             _cached[1].close()
             _cached = None
+
+
+# Unload before interpreter shutdown, when llama.cpp's own __del__ can no longer run cleanly.
+atexit.register(release_models)
 
 
 class LlamaCppBackend(ChatBackend):

@@ -19,13 +19,13 @@ Whatever the server was asked, the answer is parsed and validated here.
 
 from __future__ import annotations
 
-import contextlib
 import http.client
 import json
 import logging
+import math
 import os
 import socket
-import threading
+import ssl
 import time
 import urllib.parse
 from collections.abc import Callable
@@ -247,25 +247,13 @@ class OpenAIHttpBackend(ChatBackend):
         """One POST to the endpoint itself, within a total deadline of ``timeout_s``.
 
         No redirect is followed and no proxy is used, so the key goes to the base URL's
-        host and port only. A watchdog shuts the socket at the deadline, so a server
-        that drips its reply cannot hold the call longer. The body is read up to
-        ``MAX_REPLY_BYTES`` (the rest is dropped and the reply reported as malformed).
+        host and port only. Every socket read and write waits at most for what is left
+        of the deadline, so a server that drips its reply cannot hold the call longer.
+        The body is read up to ``MAX_REPLY_BYTES`` (a longer reply is malformed).
         """
         parts = urllib.parse.urlsplit(self.endpoint)
-        kind = http.client.HTTPSConnection if parts.scheme == "https" else http.client.HTTPConnection
-        conn = kind(parts.hostname or "", parts.port, timeout=self.timeout_s)
-        expired = threading.Event()
-
-        def expire() -> None:
-            expired.set()
-            sock = conn.sock
-            if sock is not None:
-                with contextlib.suppress(OSError):
-                    sock.shutdown(socket.SHUT_RDWR)
-
-        timer = threading.Timer(self.timeout_s, expire)
-        timer.daemon = True
-        timer.start()
+        deadline = time.monotonic() + self.timeout_s
+        conn = _DeadlineConnection(parts.scheme == "https", parts.hostname or "", parts.port, deadline)
         try:
             path = (parts.path or "/") + (f"?{parts.query}" if parts.query else "")
             conn.request("POST", path, body=data, headers=headers)
@@ -275,15 +263,10 @@ class OpenAIHttpBackend(ChatBackend):
             while size <= MAX_REPLY_BYTES and (chunk := response.read1(65536)):
                 chunks.append(chunk)
                 size += len(chunk)
-            if expired.is_set():
-                raise TimeoutError
             return response.status, response.headers, b"".join(chunks)[: MAX_REPLY_BYTES + 1]
-        except (OSError, http.client.HTTPException):
-            if expired.is_set():
-                raise TimeoutError(f"no complete reply within {self.timeout_s:g} s") from None
-            raise
+        except TimeoutError:
+            raise TimeoutError(f"no complete reply within {self.timeout_s:g} s") from None
         finally:
-            timer.cancel()
             conn.close()
 
     def _parse_body(self, raw: bytes) -> dict[str, Any]:
@@ -352,6 +335,69 @@ class OpenAIHttpBackend(ChatBackend):
         """`text` with the API key (if any is set) masked."""
         key = os.environ.get(self.api_key_env, "") if self.api_key_env else ""
         return text.replace(key, MASK) if len(key) >= 4 else text
+
+
+class _DeadlineSocket(socket.socket):
+    """A socket whose every wait is bounded by what is left of one shared deadline."""
+
+    deadline = math.inf
+
+    def _arm(self) -> None:
+        left = self.deadline - time.monotonic()
+        if left <= 0:
+            raise TimeoutError("deadline passed")
+        self.settimeout(left)
+
+    def recv_into(self, *args: Any, **kwargs: Any) -> int:
+        self._arm()
+        return super().recv_into(*args, **kwargs)
+
+    def recv(self, *args: Any, **kwargs: Any) -> bytes:
+        self._arm()
+        return super().recv(*args, **kwargs)
+
+    def sendall(self, *args: Any, **kwargs: Any) -> None:
+        self._arm()
+        super().sendall(*args, **kwargs)
+
+
+class _DeadlineSSLSocket(ssl.SSLSocket):
+    """The TLS counterpart of :class:`_DeadlineSocket`."""
+
+    deadline = math.inf
+    _arm = _DeadlineSocket._arm
+
+    def recv_into(self, *args: Any, **kwargs: Any) -> int:
+        self._arm()
+        return super().recv_into(*args, **kwargs)
+
+    def recv(self, *args: Any, **kwargs: Any) -> bytes:
+        self._arm()
+        return super().recv(*args, **kwargs)
+
+    def sendall(self, *args: Any, **kwargs: Any) -> None:
+        self._arm()
+        super().sendall(*args, **kwargs)
+
+
+class _DeadlineConnection(http.client.HTTPConnection):
+    """An HTTP(S) connection to one host whose socket keeps a total deadline."""
+
+    def __init__(self, tls: bool, host: str, port: int | None, deadline: float) -> None:
+        super().__init__(host, port or (443 if tls else 80), timeout=max(1e-3, deadline - time.monotonic()))
+        self.tls, self.deadline = tls, deadline
+
+    def connect(self) -> None:
+        raw = socket.create_connection((self.host, self.port), max(1e-3, self.deadline - time.monotonic()))
+        if self.tls:
+            context = ssl.create_default_context()
+            context.sslsocket_class = _DeadlineSSLSocket
+            raw.settimeout(max(1e-3, self.deadline - time.monotonic()))
+            sock: Any = context.wrap_socket(raw, server_hostname=self.host)
+        else:
+            sock = _DeadlineSocket(raw.family, raw.type, raw.proto, fileno=raw.detach())
+        sock.deadline = self.deadline
+        self.sock = sock
 
 
 class _Malformed(Exception):
