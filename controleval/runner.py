@@ -222,6 +222,10 @@ def describe_backend(config: RunConfig) -> dict[str, Any]:
 
     cfg = load_config().with_overrides(backend=config.backend, model=config.model, adapter=config.adapter,
                                        base_url=config.base_url, api_key_env=config.api_key_env)
+    if cfg.backend == "openai":
+        from controlagent.llm.openai_http import check_base_url
+
+        check_base_url(cfg.base_url)
     out: dict[str, Any] = {"backend": cfg.backend, "model": cfg.model, "adapter": cfg.adapter,
                            "base_url": cfg.base_url if cfg.backend == "openai" else None, "files": {}}
     if cfg.backend == "llamacpp":
@@ -421,11 +425,11 @@ def run(
     if n_jobs > MAX_JOBS:
         raise RunError(f"{trials} trial(s) x {n_jobs // trials} task(s) = {n_jobs} jobs, more than the "
                        f"{MAX_JOBS} one invocation may run; use fewer --trials or a --limit")
+    backend = describe_backend(config)
     run_dir = prepare_dir(out_dir, "run directory")
     links = [name for name in (MANIFEST, RESULTS, LOCK, TRACES) if (run_dir / name).is_symlink()]
     if links:
         raise RunError(f"{run_dir}: {', '.join(links)} is a symlink; a run directory holds only its own files")
-    backend = describe_backend(config)
     lock = _lock(run_dir)
     try:
         manifest = build_manifest(config, task_set, selected, backend)

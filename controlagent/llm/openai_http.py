@@ -108,11 +108,7 @@ class OpenAIHttpBackend(ChatBackend):
         sleep: Callable[[float], None] = time.sleep,
     ) -> None:
         super().__init__(defaults=defaults, trace=trace)
-        parsed = urllib.parse.urlsplit(base_url)
-        if parsed.scheme not in ("http", "https") or not parsed.hostname:
-            raise ConfigError(
-                f"base_url must be an http(s) URL like http://127.0.0.1:8080/v1, got {_safe_url(base_url)!r}"
-            )
+        check_base_url(base_url)
         if response_format not in FORMATS:
             raise ConfigError(f"response_format must be one of {', '.join(FORMATS)}, got {response_format!r}")
         if retries < 0 or timeout_s <= 0:
@@ -438,6 +434,24 @@ def _error_text(body: bytes) -> str:
     except (ValueError, RecursionError):
         pass
     return (str(raw).strip() or "no message")[:300]
+
+
+def check_base_url(base_url: str | None) -> None:
+    """Refuse a base URL that is absent or not a plain http(s) URL with a host (ConfigError)."""
+    if not base_url:
+        raise ConfigError("the openai backend needs a base URL (--base-url or base_url in the config file)")
+    try:
+        parsed = urllib.parse.urlsplit(base_url)
+        ok = parsed.scheme in ("http", "https") and bool(parsed.hostname)
+        parsed.port  # noqa: B018 - raises ValueError on a port out of range
+    except ValueError:
+        ok = False
+    if not ok:
+        try:
+            safe = _safe_url(base_url)
+        except ValueError:
+            safe = base_url if "@" not in base_url else "(a URL with credentials)"
+        raise ConfigError(f"base_url must be an http(s) URL like http://127.0.0.1:8080/v1, got {safe!r}")
 
 
 def _retry_after(value: str | None) -> float | None:
