@@ -47,6 +47,8 @@ threadpool_limits(limits=1, user_api="blas")
 SETTLING_BAND = 0.02
 _INF = float("inf")
 _MAX_POINTS = 200_000
+#: Most points on the argument-principle contour of a delayed loop (bounds its time and memory).
+_MAX_CONTOUR = 2_000_000
 
 
 @dataclass(frozen=True)
@@ -248,7 +250,7 @@ def _scan_if_inconsistent(f, found: list[float], lo: float, hi: float) -> list[f
         return found
     grid = np.geomspace(a, b, 400)
     vals = np.array([f(w) for w in grid])
-    extra = list(found)
+    extra = list(found) + [float(w) for w in grid[vals == 0]]
     for i in np.flatnonzero(np.sign(vals[:-1]) * np.sign(vals[1:]) < 0):
         lo_i, hi_i = grid[i], grid[i + 1]
         if not any(lo_i <= w <= hi_i for w in found):
@@ -359,7 +361,10 @@ def margins(loop: _Loop, extra_freqs: list[float] | None = None) -> dict[str, An
         pm, wc = _INF, None
     if loop.delay:
         hi = max(10 * max(wcs, default=w0), 10 * w0)
-        _check_delay_turns(hi * loop.delay, "the phase crossovers")
+        # Follow the delay's phase up to ten times the last gain crossover, and further
+        # (towards the plant's own frequencies) only as far as MAX_DELAY_TURNS reaches.
+        _check_delay_turns(10 * max(wcs, default=0.0) * loop.delay, "ten times the gain crossover")
+        hi = min(hi, max(10 * max(wcs, default=0.0), MAX_DELAY_TURNS * 2 * math.pi / loop.delay))
     wpcs = phase_crossovers(loop, w0, lo, hi)
     gm, wpc, gm_low = _INF, None, -_INF
     for w in wpcs:
@@ -554,6 +559,9 @@ def delay_rhp_roots(num: np.ndarray, den: np.ndarray, delay: float) -> int | Non
         coarse = np.flatnonzero(np.abs(steps) > np.pi / 6)
         if coarse.size == 0:
             break
+        if path.size + coarse.size > _MAX_CONTOUR:
+            raise EvaluationError(f"the exact stability count of this delayed loop needs more than {_MAX_CONTOUR} "
+                                  "contour points; its dynamics are far too fast for its delay")
         mids = (path[coarse] + path[coarse + 1]) / 2
         path = np.insert(path, coarse + 1, mids)
         vals = np.insert(vals, coarse + 1, f(mids))

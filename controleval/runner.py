@@ -222,12 +222,14 @@ def describe_backend(config: RunConfig) -> dict[str, Any]:
 
     cfg = load_config().with_overrides(backend=config.backend, model=config.model, adapter=config.adapter,
                                        base_url=config.base_url, api_key_env=config.api_key_env)
+    base_url = None
     if cfg.backend == "openai":
-        from controlagent.llm.openai_http import check_base_url
+        from controlagent.llm.openai_http import _safe_url, check_base_url
 
         check_base_url(cfg.base_url)
+        base_url = _safe_url(cfg.base_url)
     out: dict[str, Any] = {"backend": cfg.backend, "model": cfg.model, "adapter": cfg.adapter,
-                           "base_url": cfg.base_url if cfg.backend == "openai" else None, "files": {}}
+                           "base_url": base_url, "files": {}}
     if cfg.backend == "llamacpp":
         from controlagent.models import chosen_adapter, load_registry, resolve_model
 

@@ -272,7 +272,7 @@ class OpenAIHttpBackend(ChatBackend):
         try:
             reply = json.loads(raw)
         except (ValueError, RecursionError):
-            return {"_invalid_body": self._redact(raw[:200].decode("utf-8", "replace"))}
+            return {"_invalid_body": self._redact(raw.decode("utf-8", "replace"))[:200]}
         if not isinstance(reply, dict):
             return {"_invalid_body": "not a JSON object"}
         return self._redact_tree(reply)
