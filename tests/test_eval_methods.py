@@ -105,7 +105,7 @@ def test_pidtune_row_records_gains_and_draws(tasks):
     (RunConfig("pidtune", model="x"), "uses no language model; drop --model"),
     (RunConfig("expert", backend="openai", base_url="u"), "drop --backend, --base-url"),
     (RunConfig("controlagent", backend="expert"), "use --method expert"),
-    (RunConfig("controlagent", max_iter=0), "--max-iter must be at least 1"),
+    (RunConfig("controlagent", max_iter=0), "--max-iter must be within [1, 1000]"),
 ])
 def test_bad_method_options_are_refused(config, message):
     with pytest.raises(MethodError, match=re.escape(message)):
