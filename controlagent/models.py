@@ -286,6 +286,8 @@ def verify_file(
             "the file is corrupted or was replaced, refusing to load it"
         )
     if not force and _hashed_here.get(_identity(path)) == sha256:
+        if not _remembered(path, sha256):
+            _remember(path, sha256)
         return
     digest = file_sha256(path, force=True)
     if digest != sha256:

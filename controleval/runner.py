@@ -24,6 +24,7 @@ settings, never on the worker count; only the order of lines does.
 from __future__ import annotations
 
 import concurrent.futures as cf
+import contextlib
 import concurrent.futures.process  # noqa: F401 - cf.process.BrokenProcessPool below
 import dataclasses
 import datetime as _dt
@@ -34,13 +35,14 @@ import json
 import multiprocessing
 import os
 import platform
+import signal
 import sys
 import threading
 import time
 from dataclasses import dataclass
 from importlib import metadata, resources
 from pathlib import Path
-from typing import Any, Callable, Iterable, Mapping, Sequence, TextIO
+from typing import Any, Callable, Iterable, Iterator, Mapping, Sequence, TextIO
 
 from controlagent.errors import ControlAgentError
 from controlagent.limits import MAX_JOBS, MAX_TRIALS, MAX_WORKERS
@@ -478,6 +480,23 @@ def run(
         os.close(lock)
 
 
+@contextlib.contextmanager
+def _workers_ignore_ctrl_c() -> Iterator[None]:
+    """Ignore SIGINT while worker processes are started, so they inherit that.
+
+    Ctrl-C reaches the whole process group; the parent alone handles it (it cancels the
+    pool and exits 130), instead of every worker printing its own traceback.
+    """
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    previous = signal.signal(signal.SIGINT, signal.SIG_IGN)
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGINT, previous)
+
+
 def _execute(todo: list[tuple[Task, int]], config: RunConfig, run_dir: Path, workers: int, backend: str,
              record: Callable[[Row], None]) -> None:
     """Solve the jobs in this process, in threads or in worker processes; rows go to ``record``."""
@@ -511,8 +530,9 @@ def _execute(todo: list[tuple[Task, int]], config: RunConfig, run_dir: Path, wor
                                       initializer=_init_process, initargs=(per_worker, os.getpid()))
         fn = _solve_in_process
     try:
-        futures = {pool.submit(fn, task, trial, str(trace_path(run_dir, (task.type, task.id, trial)))): (task, trial)
-                   for task, trial in todo}
+        with _workers_ignore_ctrl_c():
+            futures = {pool.submit(fn, task, trial, str(trace_path(run_dir, (task.type, task.id, trial)))): (task, trial)
+                       for task, trial in todo}
         for future in cf.as_completed(futures):
             record(Row.from_json(future.result()))
     except BaseException:

@@ -240,17 +240,19 @@ def no_secret_anywhere(*places: Path, texts: tuple[str, ...] = ()) -> None:
 
 # ----------------------------------------------------------------------------- 1. errors and Ctrl-C
 
-def test_eval_run_ctrl_c_exits_130_and_resumes(tmp_path: Path) -> None:
+@pytest.mark.parametrize("workers", ["1", "2"])
+def test_eval_run_ctrl_c_exits_130_and_resumes(workers: str, tmp_path: Path) -> None:
     out = tmp_path / "run"
     command = [sys.executable, "-m", "controlagent.cli", "eval", "run", "--method", "expert", "--out", str(out),
-               "--quiet"]
-    process = subprocess.Popen(command, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=ROOT)
+               "--quiet", "--workers", workers]
+    process = subprocess.Popen(command, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=ROOT,
+                               start_new_session=True)
     deadline = time.monotonic() + 60
     results = out / "results.jsonl"
     while not (results.is_file() and results.read_text()):
         assert process.poll() is None and time.monotonic() < deadline
         time.sleep(0.05)
-    process.send_signal(signal.SIGINT)
+    os.killpg(process.pid, signal.SIGINT)  # as a terminal's Ctrl-C does: the whole process group
     stdout, stderr = process.communicate(timeout=30)
     assert process.returncode == 130, stderr
     assert "Traceback" not in stderr and "interrupted" in stderr
