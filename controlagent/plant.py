@@ -50,7 +50,7 @@ def _check_coeffs(name: str, values: Iterable[Any]) -> np.ndarray:
         if isinstance(v, bool) or not isinstance(v, (int, float, np.integer, np.floating)):
             raise PlantError(f"coefficient {name}[{i}] = {v!r} is not a number")
         if not math.isfinite(float(v)):
-            raise PlantError(f"coefficient {name}[{i}] = {v!r} is not finite")
+            raise PlantError(f"coefficient {name}[{i}] = {float(v)} is not finite")
         out.append(float(v))
     if not out:
         raise PlantError(f"{name} has no coefficients")
@@ -343,7 +343,7 @@ class _Parser:
                 n_float = sign * float(self.advance().text)
             else:
                 raise self.error(f"expected an integer exponent after {op.text!r}")
-            if n_float != int(n_float) or abs(n_float) > 64:
+            if not abs(n_float) <= 64 or n_float != int(n_float):
                 raise self.error(f"exponent {n_float:g} is not a small integer", exp_col)
             n = int(n_float)
             num, den = (base.num, base.den) if n >= 0 else (base.den, base.num)
@@ -520,7 +520,8 @@ def parse_plant(text: str) -> Plant:
         return plant_from_mapping(obj)
     if _KEYED.match(stripped):
         return _parse_keyed(stripped)
-    value = _Parser(text).parse()
+    with np.errstate(all="ignore"):  # an overflow shows up as a non-finite coefficient, refused below
+        value = _Parser(text).parse()
     if value.delay < 0:
         raise PlantError(f"negative delay {value.delay:g} s (exp with a positive exponent): a plant cannot respond before its input")
     return Plant.from_coeffs(_trim(value.num), _trim(value.den), round(value.delay, 15))
