@@ -26,6 +26,7 @@
 from __future__ import annotations
 
 import cmath
+import functools
 import math
 from dataclasses import dataclass, field
 from typing import Any
@@ -33,6 +34,8 @@ from typing import Any
 import numpy as np
 
 from controlagent._blas import single_thread_blas
+from controlagent.errors import ControlAgentError, EvaluationError
+from controlagent.limits import MAX_DELAY_TURNS
 from controlagent.loopshape import Controller
 from controlagent.plant import Plant, _trim
 
@@ -47,6 +50,8 @@ def brentq(f: Any, a: float, b: float, **options: Any) -> float:
     return solve(f, a, b, **options)
 _INF = float("inf")
 _MAX_POINTS = 200_000
+#: Most points on the argument-principle contour of a delayed loop (bounds its time and memory).
+_MAX_CONTOUR = 2_000_000
 
 
 @dataclass(frozen=True)
@@ -248,7 +253,7 @@ def _scan_if_inconsistent(f, found: list[float], lo: float, hi: float) -> list[f
         return found
     grid = np.geomspace(a, b, 400)
     vals = np.array([f(w) for w in grid])
-    extra = list(found)
+    extra = list(found) + [float(w) for w in grid[vals == 0]]
     for i in np.flatnonzero(np.sign(vals[:-1]) * np.sign(vals[1:]) < 0):
         lo_i, hi_i = grid[i], grid[i + 1]
         if not any(lo_i <= w <= hi_i for w in found):
@@ -321,6 +326,19 @@ def phase_crossovers(loop: _Loop, w0: float, lo: float, hi: float) -> list[float
     return _dedupe(found)
 
 
+def _check_delay_turns(w_tau: float, what: str) -> None:
+    """Refuse a delay x frequency product whose phase wraps more than MAX_DELAY_TURNS times.
+
+    This also bounds the exact stability count: the delay only turns the phase of
+    ``den + num e^{-s tau}`` where the loop gain is near 1 or above, below the range checked.
+    """
+    turns = w_tau / (2 * math.pi)
+    if not turns <= MAX_DELAY_TURNS:
+        raise EvaluationError(f"the delay turns the phase {turns:.3g} times over the range that {what} needs, "
+                              f"more than the {MAX_DELAY_TURNS} the evaluator follows; the loop is far too fast "
+                              "for its delay")
+
+
 def _dedupe(ws: list[float], rtol: float = 1e-7) -> list[float]:
     out: list[float] = []
     for w in sorted(ws):
@@ -346,6 +364,10 @@ def margins(loop: _Loop, extra_freqs: list[float] | None = None) -> dict[str, An
         pm, wc = _INF, None
     if loop.delay:
         hi = max(10 * max(wcs, default=w0), 10 * w0)
+        # Follow the delay's phase up to ten times the last gain crossover, and further
+        # (towards the plant's own frequencies) only as far as MAX_DELAY_TURNS reaches.
+        _check_delay_turns(10 * max(wcs, default=0.0) * loop.delay, "ten times the gain crossover")
+        hi = min(hi, max(10 * max(wcs, default=0.0), MAX_DELAY_TURNS * 2 * math.pi / loop.delay))
     wpcs = phase_crossovers(loop, w0, lo, hi)
     gm, wpc, gm_low = _INF, None, -_INF
     for w in wpcs:
@@ -540,6 +562,9 @@ def delay_rhp_roots(num: np.ndarray, den: np.ndarray, delay: float) -> int | Non
         coarse = np.flatnonzero(np.abs(steps) > np.pi / 6)
         if coarse.size == 0:
             break
+        if path.size + coarse.size > _MAX_CONTOUR:
+            raise EvaluationError(f"the exact stability count of this delayed loop needs more than {_MAX_CONTOUR} "
+                                  "contour points; its dynamics are far too fast for its delay")
         mids = (path[coarse] + path[coarse + 1]) / 2
         path = np.insert(path, coarse + 1, mids)
         vals = np.insert(vals, coarse + 1, f(mids))
@@ -567,6 +592,24 @@ def closed_loop(plant: Plant, controller: Controller, pade_order: int = 5) -> tu
     return n, _clean(char), model
 
 
+def _guarded(fn):  # type: ignore[no-untyped-def]
+    """Report a numerical breakdown of the evaluator as an :class:`EvaluationError`."""
+
+    @functools.wraps(fn)
+    def wrapper(*args: Any, **kwargs: Any) -> Any:
+        try:
+            with np.errstate(all="ignore"):
+                return fn(*args, **kwargs)
+        except ControlAgentError:
+            raise
+        except (ArithmeticError, ValueError, np.linalg.LinAlgError) as exc:
+            raise EvaluationError(f"the loop cannot be evaluated numerically ({type(exc).__name__}: {exc}); "
+                                  "its coefficients span too many orders of magnitude") from None
+
+    return wrapper
+
+
+@_guarded
 def evaluate(
     plant: Plant, controller: Controller, pade_order: int = 5, stability_margin: float = 0.0
 ) -> Performance:

@@ -326,7 +326,9 @@ def _write_outputs(out: Path, plant: Plant, req: Requirements, rt: Route, result
         table = metrics_table(best.performance, best.assessment.verdicts if best.assessment else {})
         plots = {name: str(p) for name, p in design_plots(plant, best.controller, best.performance, out,
                                                           req).items()}
+    from controlagent.outputs import write_text
+
     report = out / "report.md"
-    report.write_text(design_report(plant, req, rt, result, proposer.backend, proposer.model, proposer.adapter,
-                                    table, plots), encoding="utf-8")
+    write_text(report, design_report(plant, req, rt, result, proposer.backend, proposer.model, proposer.adapter,
+                                     table, plots))
     return report, plots

@@ -18,6 +18,8 @@ from controlagent.cli_models import models_app
 from controlagent.errors import ControlAgentError
 from controlagent.finetune.cli import finetune_app
 from controleval.cli import eval_app
+from controlagent.cli_errors import cli_command, set_debug
+from controlagent.outputs import out_dir_arg, prepare_dir
 
 app = typer.Typer(
     help="Design and check feedback controllers with local LLM agents, offline.",
@@ -39,8 +41,10 @@ def _version(value: bool) -> None:
 
 @app.callback()
 def _main(version: bool = typer.Option(False, "--version", callback=_version, is_eager=True,
-                                       help="Print the version and exit.")) -> None:
+                                       help="Print the version and exit."),
+          debug: bool = typer.Option(False, "--debug", help="Show a traceback with an error.")) -> None:
     """Design and check feedback controllers with local LLM agents, offline."""
+    set_debug(debug)
 
 
 def fail(message: str, code: int = 2) -> None:
@@ -61,6 +65,7 @@ def parse_coeffs(text: str, name: str) -> list[float]:
 
 
 @app.command()
+@cli_command
 def evaluate(
     plant: Annotated[str, typer.Argument(help='Plant, e.g. "19.95/(s+0.3897)", "num=[1] den=[1 2] delay=0.1" or JSON.')],
     pm: opt.Pm,
@@ -74,7 +79,7 @@ def evaluate(
     gm: opt.Gm = None,
     overshoot: opt.Overshoot = None,
     pade_order: int = typer.Option(5, "--pade-order", min=1, max=12, help="Padé order for a delay in the time domain."),
-    plot: Optional[Path] = typer.Option(None, "--plot", help="Write bode.png and step.png into this directory."),
+    plot: Optional[Path] = typer.Option(None, "--plot", parser=out_dir_arg, help="Write bode.png and step.png into this directory."),
     as_json: bool = typer.Option(False, "--json", help="Print one JSON object instead of a table."),
 ) -> None:
     """Evaluate one controller on a plant against requirements (the Python computation agent)."""
@@ -86,6 +91,8 @@ def evaluate(
 
     try:
         g, req = parse_plant(plant), requirements(pm, ts, sse, gm, overshoot)
+        if plot is not None:
+            prepare_dir(plot, "--plot directory")
         if num is not None or den is not None:
             if num is None or den is None:
                 fail("give both --num and --den for your own controller")
@@ -130,6 +137,7 @@ def evaluate(
 
 
 @app.command()
+@cli_command
 def design(
     plant: Annotated[str, typer.Argument(help='Plant, e.g. "19.95/(s+0.3897)" (same syntax as evaluate).')],
     pm: opt.Pm,
@@ -149,15 +157,22 @@ def design(
     protocol: opt.Protocol = None,
     trust_router: bool = typer.Option(False, "--trust-router",
                                       help="Use the LLM's routing even when it disagrees with the computed class."),
-    out: Path = typer.Option(Path("design-out"), "--out", help="Folder for report.md, trace.jsonl, bode.png, step.png."),
+    out: Path = typer.Option(Path("design-out"), "--out", parser=out_dir_arg,
+                             help="Folder for report.md, trace.jsonl, bode.png, step.png."),
     as_json: bool = typer.Option(False, "--json", help="Print one JSON object at the end (progress goes to stderr)."),
 ) -> None:
     """Design a controller with an LLM agent (or the expert engineer), verified by Python."""
     from controlagent.api import design as run_design
+    from controlagent.api import requirements
+    from controlagent.llm.base import check_sampling
+    from controlagent.plant import parse_plant
     from controlagent.report import metrics_table
 
     say = (lambda m: typer.echo(m, err=True)) if as_json else typer.echo
     try:
+        check_sampling(temperature=temperature, seed=seed)
+        parse_plant(plant), requirements(pm, ts, sse, gm, overshoot)  # bad input is refused before --out is made
+        prepare_dir(out, "--out directory")
         d = run_design(plant, pm=pm, ts=ts, sse=sse, gm=gm, overshoot=overshoot, backend=backend, model=model,
                        adapter=adapter, base_url=base_url, api_key_env=api_key_env, max_iter=max_iter, seed=seed,
                        temperature=temperature, compact=compact, protocol=protocol or "assisted",

@@ -6,6 +6,8 @@ from typing import Annotated, Optional
 
 import typer
 
+from controlagent.limits import MAX_ITERATIONS
+
 Pm = Annotated[float, typer.Option("--pm", help="Minimum phase margin (deg).")]
 Ts = Annotated[str, typer.Option("--ts", help="Settling-time window MIN:MAX (s).")]
 Sse = Annotated[Optional[float], typer.Option("--sse", help="Maximum steady-state error for a unit step.")]
@@ -26,7 +28,7 @@ Protocol = Annotated[Optional[str], typer.Option("--protocol", help="paper: the 
 BaseUrl = Annotated[Optional[str], typer.Option("--base-url", help="OpenAI-compatible server URL (openai backend).")]
 ApiKeyEnv = Annotated[Optional[str], typer.Option("--api-key-env", help="Name of the environment variable holding "
                                                   "the API key (openai backend).")]
-MaxIter = Annotated[Optional[int], typer.Option("--max-iter", min=1, help="Iteration budget (default: the agent's, "
+MaxIter = Annotated[Optional[int], typer.Option("--max-iter", min=1, max=MAX_ITERATIONS, help="Iteration budget (default: the agent's, "
                                                 "10/20/30).")]
 Seed = Annotated[int, typer.Option("--seed", help="Sampling seed (eval run: also the pidtune crossover draws).")]
 Temperature = Annotated[Optional[float], typer.Option("--temperature", help="Sampling temperature.")]

@@ -25,6 +25,7 @@ from typing import Any, Iterable, Sequence
 import numpy as np
 
 from controlagent.errors import PlantError
+from controlagent.limits import MAX_COEFF, MAX_DEGREE, MAX_DELAY, MAX_NESTING, MAX_PLANT_TEXT, MIN_COEFF
 
 #: Agent numbers and the plant class each one designs for (``docs/design-loop.md``).
 AGENT_CLASSES: dict[int, str] = {
@@ -50,7 +51,7 @@ def _check_coeffs(name: str, values: Iterable[Any]) -> np.ndarray:
         if isinstance(v, bool) or not isinstance(v, (int, float, np.integer, np.floating)):
             raise PlantError(f"coefficient {name}[{i}] = {v!r} is not a number")
         if not math.isfinite(float(v)):
-            raise PlantError(f"coefficient {name}[{i}] = {v!r} is not finite")
+            raise PlantError(f"coefficient {name}[{i}] = {float(v)} is not finite")
         out.append(float(v))
     if not out:
         raise PlantError(f"{name} has no coefficients")
@@ -121,6 +122,16 @@ class Rational:
     def __str__(self) -> str:
         text = f"({poly_to_str(self.num)})/({poly_to_str(self.den)})"
         return text + (f"*exp(-{self.delay:g}s)" if self.delay else "")
+def check_magnitudes(num: np.ndarray, den: np.ndarray, error: type[Exception]) -> None:
+    """Refuse coefficients (denominator monic) outside [MIN_COEFF, MAX_COEFF] in magnitude."""
+    for name, values in (("numerator", num), ("denominator", den)):
+        mags = np.abs(values[values != 0])
+        if mags.size and mags.max() > MAX_COEFF:
+            raise error(f"a {name} coefficient is {mags.max():.3g} (denominator monic), above the "
+                        f"{MAX_COEFF:g} limit; rescale time or gain")
+        if mags.size and mags.min() < MIN_COEFF:
+            raise error(f"a {name} coefficient is {mags.min():.3g} (denominator monic), below the "
+                        f"{MIN_COEFF:g} limit; drop it or rescale time or gain")
 
 
 @dataclass(frozen=True)
@@ -157,6 +168,10 @@ class Plant(Rational):
             raise PlantError(f"delay {delay!r} is not finite")
         if delay < 0:
             raise PlantError(f"negative delay {delay:g} s: a plant cannot respond before its input")
+        if delay > MAX_DELAY:
+            raise PlantError(f"delay {delay:g} s is longer than the {MAX_DELAY:g} s limit")
+        if d.size - 1 > MAX_DEGREE:
+            raise PlantError(f"denominator degree {d.size - 1} is above the limit of {MAX_DEGREE}")
         if n.size > d.size:
             raise PlantError(
                 f"improper plant: numerator degree {n.size - 1} exceeds denominator degree {d.size - 1}"
@@ -167,6 +182,7 @@ class Plant(Rational):
         n, d = n / lead, d / lead
         if not (np.all(np.isfinite(n)) and np.all(np.isfinite(d))):
             raise PlantError("coefficients overflow when the denominator is made monic")
+        check_magnitudes(n, d, PlantError)
         return cls(tuple(float(x) for x in n), tuple(float(x) for x in d), delay)
 
     @property
@@ -279,6 +295,7 @@ class _Parser:
         self.toks = _tokenize(text)
         self.i = 0
         self.open_parens: list[int] = []
+        self.depth = 0
 
     @property
     def tok(self) -> _Tok:
@@ -291,7 +308,8 @@ class _Parser:
 
     def error(self, msg: str, col: int | None = None, detail: str = "") -> PlantError:
         where = col if col is not None else self.tok.col
-        return PlantError(f"{msg} at column {where}{': ' + detail if detail else ''} (in {self.text!r})")
+        text = self.text if len(self.text) <= 80 else self.text[:77] + "..."
+        return PlantError(f"{msg} at column {where}{': ' + detail if detail else ''} (in {text!r})")
 
     def end_col(self) -> int:
         """Column of the last non-blank character (where an unfinished input stops)."""
@@ -335,11 +353,28 @@ class _Parser:
                 if not np.any(rhs.num):
                     raise self.error("division by zero", op.col)
                 value = _Rat(np.polymul(value.num, rhs.den), np.polymul(value.den, rhs.num), value.delay - rhs.delay)
+            value = self.bounded(_Rat(_trim(value.num), _trim(value.den), value.delay), op.col)
+
+    def nested(self) -> None:
+        """Count one level of nesting (a group, a sign, an ``e^``); refuse more than the limit."""
+        self.depth += 1
+        if self.depth > MAX_NESTING + 1:  # the innermost term counts one
+            raise self.error(f"the expression is nested more than {MAX_NESTING} levels deep")
+
+    def bounded(self, value: _Rat, col: int) -> _Rat:
+        """``value``, unless a polynomial in it is of a degree above the limit."""
+        if max(value.num.size, value.den.size) - 1 > MAX_DEGREE:
+            raise self.error(f"a polynomial of degree above {MAX_DEGREE} (the limit)", col)
+        return value
 
     def unary(self) -> _Rat:
         if self.tok.text in ("+", "-"):
             op = self.advance()
-            value = self.unary()
+            self.nested()
+            try:
+                value = self.unary()
+            finally:
+                self.depth -= 1
             return _Rat(-value.num, value.den, value.delay) if op.text == "-" else value
         return self.power()
 
@@ -360,7 +395,7 @@ class _Parser:
                 n_float = sign * float(self.advance().text)
             else:
                 raise self.error(f"expected an integer exponent after {op.text!r}")
-            if n_float != int(n_float) or abs(n_float) > 64:
+            if not abs(n_float) <= 64 or n_float != int(n_float):
                 raise self.error(f"exponent {n_float:g} is not a small integer", exp_col)
             n = int(n_float)
             num, den = (base.num, base.den) if n >= 0 else (base.den, base.num)
@@ -369,10 +404,18 @@ class _Parser:
             rn, rd = np.array([1.0]), np.array([1.0])
             for _ in range(abs(n)):
                 rn, rd = np.polymul(rn, num), np.polymul(rd, den)
+                self.bounded(_Rat(_trim(rn), _trim(rd)), exp_col)
             return _Rat(rn, rd, base.delay * n)
         return base
 
     def atom(self) -> _Rat:
+        self.nested()
+        try:
+            return self._atom()
+        finally:
+            self.depth -= 1
+
+    def _atom(self) -> _Rat:
         t = self.tok
         if t.kind == "num":
             self.advance()
@@ -426,7 +469,7 @@ class _Parser:
             raise self.error("a delay must multiply the whole transfer function; cannot add terms with different delays", col)
         bn = -b.num if subtract else b.num
         num = np.polyadd(np.polymul(a.num, b.den), np.polymul(bn, a.den))
-        return _Rat(num, np.polymul(a.den, b.den), a.delay)
+        return self.bounded(_Rat(_trim(num), _trim(np.polymul(a.den, b.den)), a.delay), col)
 
     def exponential(self, arg: _Rat, col: int) -> _Rat:
         """exp(c - tau*s): a gain exp(c) times a delay tau; anything else is rejected."""
@@ -517,21 +560,37 @@ def parse_plant(text: str) -> Plant:
     stripped = text.strip()
     if not stripped:
         raise PlantError("empty plant description")
+    if len(stripped) > MAX_PLANT_TEXT:
+        raise PlantError(f"the plant description has {len(stripped)} characters, more than the {MAX_PLANT_TEXT} limit")
     if stripped.startswith("{"):
         try:
             obj = json.loads(stripped)
         except json.JSONDecodeError as exc:
             raise PlantError(f"invalid JSON plant: {exc.msg} at column {exc.colno}") from None
+        except RecursionError:
+            raise PlantError("invalid JSON plant: nested too deeply") from None
         return plant_from_mapping(obj)
     if _KEYED.match(stripped):
         return _parse_keyed(stripped)
-    value = _Parser(text).parse()
+    with np.errstate(all="ignore"):  # an overflow shows up as a non-finite coefficient, refused below
+        value = _Parser(text).parse()
     if value.delay < 0:
         raise PlantError(f"negative delay {value.delay:g} s (exp with a positive exponent): a plant cannot respond before its input")
     return Plant.from_coeffs(_trim(value.num), _trim(value.den), round(value.delay, 15))
 
 
 # --------------------------------------------------------------------------- other libraries' systems
+
+def _denoised(coeffs: Any) -> list[float]:
+    """Coefficients of a converted system with round-off residue (below 1e-12 of the largest) set to 0.
+
+    A state-space or zero-pole system turned into a transfer function leaves terms like
+    ``8.9e-16`` where the exact coefficient is zero; they are not part of the system.
+    """
+    values = np.asarray(coeffs, dtype=float)
+    scale = float(np.max(np.abs(values))) if values.size else 0.0
+    return [0.0 if abs(v) < 1e-12 * scale else float(v) for v in values]
+
 
 def system_coeffs(obj: Any, what: str = "plant") -> tuple[Any, Any, float]:
     """``(num, den, delay)`` of a tuple or a SISO python-control / :mod:`scipy.signal` system.
@@ -555,7 +614,7 @@ def system_coeffs(obj: Any, what: str = "plant") -> tuple[Any, Any, float]:
             raise ValueError(f"the {what} is a discrete-time system (dt={obj.dt}); give a continuous-time one")
         if not isinstance(obj, control.TransferFunction):
             obj = control.tf(obj)
-        return list(obj.num[0][0]), list(obj.den[0][0]), 0.0
+        return _denoised(obj.num[0][0]), _denoised(obj.den[0][0]), 0.0
     signal = sys.modules.get("scipy.signal")
     if signal is not None and isinstance(obj, (signal.lti, signal.dlti)):
         if isinstance(obj, signal.dlti):
@@ -563,7 +622,7 @@ def system_coeffs(obj: Any, what: str = "plant") -> tuple[Any, Any, float]:
         tf = obj.to_tf()
         if np.ndim(tf.num) != 1 or np.ndim(tf.den) != 1:
             raise ValueError(f"the {what} has several outputs or inputs; give a SISO system")
-        return list(tf.num), list(tf.den), 0.0
+        return _denoised(tf.num), _denoised(tf.den), 0.0
     raise TypeError(f"cannot make a {what} from an object of type {type(obj).__name__!r}: give text like '1/(s+1)', (num, den), "
                     "(num, den, delay), a python-control TransferFunction or a scipy.signal lti")
 

@@ -14,6 +14,7 @@ from matplotlib.figure import Figure
 
 from controlagent.analysis import SETTLING_BAND, Performance, _Loop, _Phase, step_response
 from controlagent.loopshape import Controller
+from controlagent.outputs import prepare_dir, save_figure
 from controlagent.plant import Plant
 from controlagent.requirements import Requirements
 
@@ -70,7 +71,7 @@ def bode_plot(plant: Plant, controller: Controller, perf: Performance, path: str
         ax.grid(True, which="both", alpha=0.3)
     fig.tight_layout()
     path = Path(path)
-    fig.savefig(path, dpi=110)
+    save_figure(fig, path, dpi=110)
     return path
 
 
@@ -106,7 +107,7 @@ def step_plot(plant: Plant, controller: Controller, perf: Performance, path: str
     ax.grid(True, alpha=0.3)
     fig.tight_layout()
     path = Path(path)
-    fig.savefig(path, dpi=110)
+    save_figure(fig, path, dpi=110)
     return path
 
 
@@ -114,6 +115,6 @@ def design_plots(plant: Plant, controller: Controller, perf: Performance, out_di
                  req: Requirements | None = None) -> dict[str, Path]:
     """Write ``bode.png`` and ``step.png`` into ``out_dir`` and return their paths."""
     out = Path(out_dir)
-    out.mkdir(parents=True, exist_ok=True)
+    out = prepare_dir(out)
     return {"bode": bode_plot(plant, controller, perf, out / "bode.png"),
             "step": step_plot(plant, controller, perf, out / "step.png", req)}

@@ -32,6 +32,8 @@ from controlagent.agents.proposers import PROPOSERS, make_proposer, proposer_kin
 from controlagent.agents.specs import AGENTS
 from controlagent.analysis import evaluate
 from controlagent.errors import ControlAgentError
+from controlagent.limits import MAX_ITERATIONS
+from controlagent.llm.base import check_sampling
 from controlagent.memory import Attempt
 from controlagent.requirements import assess
 from controlagent.trace import TraceWriter
@@ -141,8 +143,9 @@ class RunConfig:
         if self.perturb and (method.proposer is None or "perturb" not in PROPOSERS[method.proposer].options):
             teachers = [m.name for m in METHODS.values() if m.proposer and "perturb" in PROPOSERS[m.proposer].options]
             raise MethodError(f"perturbed first answers are a teacher option of --method {', '.join(teachers)}")
-        if self.max_iter is not None and self.max_iter < 1:
-            raise MethodError(f"--max-iter must be at least 1, got {self.max_iter}")
+        if self.max_iter is not None and not 1 <= self.max_iter <= MAX_ITERATIONS:
+            raise MethodError(f"--max-iter must be within [1, {MAX_ITERATIONS}], got {self.max_iter}")
+        check_sampling(self.temperature, self.seed, self.max_tokens)
         return method
 
 

@@ -1,4 +1,4 @@
-"""OpenAI-compatible HTTP chat backend (stdlib ``urllib``), for llama.cpp servers and others.
+"""OpenAI-compatible HTTP chat backend (stdlib ``http.client``), for llama.cpp servers and others.
 
 The API key is read from the environment variable *named* in the config at each request
 and is never stored on the backend, so it cannot appear in a repr, a trace, a log line
@@ -22,16 +22,18 @@ from __future__ import annotations
 import http.client
 import json
 import logging
+import math
 import os
+import socket
+import ssl
 import time
-import urllib.error
 import urllib.parse
-import urllib.request
 from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
 
 from controlagent.config import ConfigError
+from controlagent.limits import MAX_ANSWER_CHARS, MAX_REPLY_BYTES, MAX_TOKENS_REPORTED
 from controlagent.llm.base import ChatBackend, ChatDefaults, ChatRequest, Completion, TraceSink
 from controlagent.llm.errors import BackendError
 from controlagent.llm.grammar import schema_to_gbnf
@@ -74,7 +76,7 @@ class OpenAIHttpBackend(ChatBackend):
     api_key_env
         Name of the environment variable holding the API key; None sends no key.
     timeout_s
-        Timeout of each HTTP attempt.
+        Total deadline of each HTTP attempt (connect, send, every byte of the reply).
     retries
         Extra attempts after a 408/429/5xx reply, a timeout or a connection error.
     backoff_s, max_backoff_s
@@ -106,11 +108,7 @@ class OpenAIHttpBackend(ChatBackend):
         sleep: Callable[[float], None] = time.sleep,
     ) -> None:
         super().__init__(defaults=defaults, trace=trace)
-        parsed = urllib.parse.urlsplit(base_url)
-        if parsed.scheme not in ("http", "https") or not parsed.hostname:
-            raise ConfigError(
-                f"base_url must be an http(s) URL like http://127.0.0.1:8080/v1, got {_safe_url(base_url)!r}"
-            )
+        check_base_url(base_url)
         if response_format not in FORMATS:
             raise ConfigError(f"response_format must be one of {', '.join(FORMATS)}, got {response_format!r}")
         if retries < 0 or timeout_s <= 0:
@@ -211,25 +209,23 @@ class OpenAIHttpBackend(ChatBackend):
         reason = ""
         for attempt in range(attempts):
             logger.debug("POST %s attempt %d/%d", _safe_url(self.endpoint), attempt + 1, attempts)
-            request = urllib.request.Request(self.endpoint, data=data, headers=self._headers(), method="POST")
             retry_after: float | None = None
             try:
-                with urllib.request.urlopen(request, timeout=self.timeout_s) as response:
-                    raw = response.read()
-            except urllib.error.HTTPError as exc:
-                failure = _HttpFailure(exc.code, self._redact(_error_text(exc)))
-                if exc.code not in RETRY_STATUSES or failure.refused_format:
-                    return failure
-                reason = f"HTTP {exc.code}: {failure.message}"
-                retry_after = _retry_after(exc.headers.get("Retry-After") if exc.headers else None)
-            except (urllib.error.URLError, TimeoutError, ConnectionError, http.client.HTTPException) as exc:
-                reason = self._redact(str(getattr(exc, "reason", exc)) or type(exc).__name__)
+                status, headers, raw = self._send(data, self._headers())
+            except (TimeoutError, OSError, http.client.HTTPException) as exc:
+                reason = self._redact(str(exc) or type(exc).__name__)
             else:
-                try:
-                    reply = json.loads(raw)
-                except ValueError:
-                    reply = {"_invalid_body": self._redact(raw[:200].decode("utf-8", "replace"))}
-                return reply if isinstance(reply, dict) else {"_invalid_body": "not a JSON object"}
+                if 300 <= status < 400:
+                    return _HttpFailure(status, "a redirect, not followed: the API key is sent to the configured "
+                                                "base URL only")
+                if status >= 400 or status < 200:
+                    failure = _HttpFailure(status, self._redact(_error_text(raw)))
+                    if status not in RETRY_STATUSES or failure.refused_format:
+                        return failure
+                    reason = f"HTTP {status}: {failure.message}"
+                    retry_after = _retry_after(headers.get("Retry-After"))
+                else:
+                    return self._parse_body(raw)
             if attempt + 1 < attempts:
                 delay = min(self.max_backoff_s, retry_after if retry_after is not None else self.backoff_s * 2**attempt)
                 logger.warning(
@@ -243,28 +239,93 @@ class OpenAIHttpBackend(ChatBackend):
                 self._sleep(delay)
         raise BackendError(f"{_safe_url(self.endpoint)} failed after {attempts} attempt(s): {reason}")
 
-    def _completion(self, reply: dict[str, Any]) -> Completion:
-        """Read a chat completions reply; a malformed one becomes an ``error`` completion."""
-        usage = reply.get("usage") or {}
-        model = str(reply.get("model") or self.model_id)
+    def _send(self, data: bytes, headers: dict[str, str]) -> tuple[int, http.client.HTTPMessage, bytes]:
+        """One POST to the endpoint itself, within a total deadline of ``timeout_s``.
+
+        No redirect is followed and no proxy is used, so the key goes to the base URL's
+        host and port only. Every socket read and write waits at most for what is left
+        of the deadline, so a server that drips its reply cannot hold the call longer.
+        The body is read up to ``MAX_REPLY_BYTES`` (a longer reply is malformed).
+        """
+        parts = urllib.parse.urlsplit(self.endpoint)
+        deadline = time.monotonic() + self.timeout_s
+        conn = _DeadlineConnection(parts.scheme == "https", parts.hostname or "", parts.port, deadline)
         try:
-            choice = reply["choices"][0]
-            text = choice["message"]["content"] or ""
-        except (KeyError, IndexError, TypeError):
-            detail = reply.get("_invalid_body") or "no choices[0].message.content"
-            return Completion("", "error", 0, 0, model, error=f"malformed server reply: {detail}")
-        finish = choice.get("finish_reason") or "stop"
-        error = None if finish in ("stop", "length") else f"server finish_reason {finish!r}"
-        details = usage.get("prompt_tokens_details") or {}
+            path = (parts.path or "/") + (f"?{parts.query}" if parts.query else "")
+            conn.request("POST", path, body=data, headers=headers)
+            response = conn.getresponse()
+            chunks: list[bytes] = []
+            size = 0
+            while size <= MAX_REPLY_BYTES and (chunk := response.read1(65536)):
+                chunks.append(chunk)
+                size += len(chunk)
+            return response.status, response.headers, b"".join(chunks)[: MAX_REPLY_BYTES + 1]
+        except TimeoutError:
+            raise TimeoutError(f"no complete reply within {self.timeout_s:g} s") from None
+        finally:
+            conn.close()
+
+    def _parse_body(self, raw: bytes) -> dict[str, Any]:
+        """The JSON object of a 2xx reply, with the key masked in every string of it."""
+        if len(raw) > MAX_REPLY_BYTES:
+            return {"_invalid_body": f"a reply of more than {MAX_REPLY_BYTES} bytes"}
+        try:
+            reply = json.loads(raw)
+        except (ValueError, RecursionError):
+            return {"_invalid_body": self._redact(raw.decode("utf-8", "replace"))[:200]}
+        if not isinstance(reply, dict):
+            return {"_invalid_body": "not a JSON object"}
+        return self._redact_tree(reply)
+
+    def _completion(self, reply: dict[str, Any]) -> Completion:
+        """Read a chat completions reply; any malformed field makes it an ``error`` completion."""
+        model = reply.get("model")
+        model = model[:200] if isinstance(model, str) and model else self.model_id
+        try:
+            if "_invalid_body" in reply:
+                raise _Malformed(str(reply["_invalid_body"]))
+            choices = reply.get("choices")
+            if not isinstance(choices, list) or not choices or not isinstance(choices[0], dict):
+                raise _Malformed("no choices[0].message.content")
+            choice = choices[0]
+            message = choice.get("message")
+            if not isinstance(message, dict):
+                raise _Malformed("choices[0].message is not an object")
+            text = message.get("content")
+            text = "" if text is None else text
+            if not isinstance(text, str):
+                raise _Malformed(f"choices[0].message.content is a {type(text).__name__}, not a string")
+            if len(text) > MAX_ANSWER_CHARS:
+                raise _Malformed(f"an answer of {len(text)} characters, more than {MAX_ANSWER_CHARS}")
+            finish = choice.get("finish_reason") or "stop"
+            if not isinstance(finish, str):
+                raise _Malformed("choices[0].finish_reason is not a string")
+            usage = _field_object(reply, "usage")
+            details = _field_object(usage, "prompt_tokens_details")
+            prompt, completion = _count(usage, "prompt_tokens"), _count(usage, "completion_tokens")
+            cached = _count(details, "cached_tokens")
+        except _Malformed as exc:
+            return Completion("", "error", 0, 0, model, error=f"malformed server reply: {exc}")
+        error = None if finish in ("stop", "length") else f"server finish_reason {finish[:40]!r}"
         return Completion(
             text=text,
             finish_reason=finish if error is None else "error",
-            prompt_tokens=int(usage.get("prompt_tokens") or 0),
-            completion_tokens=int(usage.get("completion_tokens") or 0),
+            prompt_tokens=prompt,
+            completion_tokens=completion,
             model=model,
             error=error,
-            cached_tokens=int(details.get("cached_tokens") or 0),
+            cached_tokens=cached,
         )
+
+    def _redact_tree(self, value: Any) -> Any:
+        """`value` (parsed JSON) with the key masked in every string, keys included."""
+        if isinstance(value, str):
+            return self._redact(value)
+        if isinstance(value, list):
+            return [self._redact_tree(v) for v in value]
+        if isinstance(value, dict):
+            return {self._redact(str(k)): self._redact_tree(v) for k, v in value.items()}
+        return value
 
     def _redact(self, text: str) -> str:
         """`text` with the API key (if any is set) masked."""
@@ -272,21 +333,125 @@ class OpenAIHttpBackend(ChatBackend):
         return text.replace(key, MASK) if len(key) >= 4 else text
 
 
-def _error_text(exc: urllib.error.HTTPError) -> str:
+class _DeadlineSocket(socket.socket):
+    """A socket whose every wait is bounded by what is left of one shared deadline."""
+
+    deadline = math.inf
+
+    def _arm(self) -> None:
+        left = self.deadline - time.monotonic()
+        if left <= 0:
+            raise TimeoutError("deadline passed")
+        self.settimeout(left)
+
+    def recv_into(self, *args: Any, **kwargs: Any) -> int:
+        self._arm()
+        return super().recv_into(*args, **kwargs)
+
+    def recv(self, *args: Any, **kwargs: Any) -> bytes:
+        self._arm()
+        return super().recv(*args, **kwargs)
+
+    def sendall(self, *args: Any, **kwargs: Any) -> None:
+        self._arm()
+        super().sendall(*args, **kwargs)
+
+
+class _DeadlineSSLSocket(ssl.SSLSocket):
+    """The TLS counterpart of :class:`_DeadlineSocket`."""
+
+    deadline = math.inf
+    _arm = _DeadlineSocket._arm
+
+    def recv_into(self, *args: Any, **kwargs: Any) -> int:
+        self._arm()
+        return super().recv_into(*args, **kwargs)
+
+    def recv(self, *args: Any, **kwargs: Any) -> bytes:
+        self._arm()
+        return super().recv(*args, **kwargs)
+
+    def sendall(self, *args: Any, **kwargs: Any) -> None:
+        self._arm()
+        super().sendall(*args, **kwargs)
+
+
+class _DeadlineConnection(http.client.HTTPConnection):
+    """An HTTP(S) connection to one host whose socket keeps a total deadline."""
+
+    def __init__(self, tls: bool, host: str, port: int | None, deadline: float) -> None:
+        super().__init__(host, port or (443 if tls else 80), timeout=max(1e-3, deadline - time.monotonic()))
+        self.tls, self.deadline = tls, deadline
+
+    def connect(self) -> None:
+        raw = socket.create_connection((self.host, self.port), max(1e-3, self.deadline - time.monotonic()))
+        if self.tls:
+            context = ssl.create_default_context()
+            context.sslsocket_class = _DeadlineSSLSocket
+            raw.settimeout(max(1e-3, self.deadline - time.monotonic()))
+            sock: Any = context.wrap_socket(raw, server_hostname=self.host)
+        else:
+            sock = _DeadlineSocket(raw.family, raw.type, raw.proto, fileno=raw.detach())
+        sock.deadline = self.deadline
+        self.sock = sock
+
+
+class _Malformed(Exception):
+    """A field of a server reply that is missing or of the wrong type or size."""
+
+
+def _field_object(obj: dict[str, Any], key: str) -> dict[str, Any]:
+    """``obj[key]`` when it is an object; {} when absent or null."""
+    value = obj.get(key)
+    if value is None:
+        return {}
+    if not isinstance(value, dict):
+        raise _Malformed(f"{key} is a {type(value).__name__}, not an object")
+    return value
+
+
+def _count(obj: dict[str, Any], key: str) -> int:
+    """A token count: a whole number within [0, MAX_TOKENS_REPORTED]; 0 when absent."""
+    value = obj.get(key)
+    if value is None:
+        return 0
+    if isinstance(value, bool) or not isinstance(value, (int, float)):
+        raise _Malformed(f"{key} is a {type(value).__name__}, not a number")
+    if not (0 <= value <= MAX_TOKENS_REPORTED and float(value).is_integer()):
+        raise _Malformed(f"{key} = {value!r} is not a token count")
+    return int(value)
+
+
+def _error_text(body: bytes) -> str:
     """The server's error message from an HTTP error reply, shortened."""
-    try:
-        raw = exc.read()[:2000].decode("utf-8", "replace")
-    except OSError:
-        raw = ""
+    raw = body[:2000].decode("utf-8", "replace")
     try:
         data = json.loads(raw)
         message = data.get("error", data) if isinstance(data, dict) else data
         if isinstance(message, dict):
             message = message.get("message", message)
         raw = message if isinstance(message, str) else json.dumps(message)
-    except ValueError:
+    except (ValueError, RecursionError):
         pass
-    return (raw.strip() or exc.reason or "no message")[:300]
+    return (str(raw).strip() or "no message")[:300]
+
+
+def check_base_url(base_url: str | None) -> None:
+    """Refuse a base URL that is absent or not a plain http(s) URL with a host (ConfigError)."""
+    if not base_url:
+        raise ConfigError("the openai backend needs a base URL (--base-url or base_url in the config file)")
+    try:
+        parsed = urllib.parse.urlsplit(base_url)
+        ok = parsed.scheme in ("http", "https") and bool(parsed.hostname)
+        parsed.port  # noqa: B018 - raises ValueError on a port out of range
+    except ValueError:
+        ok = False
+    if not ok:
+        try:
+            safe = _safe_url(base_url)
+        except ValueError:
+            safe = base_url if "@" not in base_url else "(a URL with credentials)"
+        raise ConfigError(f"base_url must be an http(s) URL like http://127.0.0.1:8080/v1, got {safe!r}")
 
 
 def _retry_after(value: str | None) -> float | None:
