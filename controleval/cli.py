@@ -104,21 +104,23 @@ def report_command(
 @eval_app.command("compare")
 def compare_command(
     runs: List[Path] = typer.Argument(..., help="Two or more run directories; differences are to the first."),
-    out: Optional[Path] = typer.Option(None, "--out", help="Also write the table to this file."),
+    out: Optional[Path] = typer.Option(None, "--out", help="Markdown file, the bar chart goes beside it as .png "
+                                       "(default: RUNDIR/compare.md of the first run)."),
 ) -> None:
-    """Per-type ASR of several runs side by side, with differences to the first."""
-    from controleval.report import compare
+    """Runs side by side: per-type ASR, AgSR, first-design success, iterations, cost; a bar chart."""
+    from controleval.compare import write_comparison
 
     if len(runs) < 2:
         _fail("give at least two run directories to compare")
     try:
-        text = compare(runs)
+        result = write_comparison(runs, out)
     except ControlAgentError as exc:
         _fail(str(exc))
         return
-    if out is not None:
-        out.write_text(text, encoding="utf-8")
-    typer.echo(text)
+    for line in result.warnings:
+        typer.echo(f"warning: {line}", err=True)
+    typer.echo(result.text)
+    typer.echo(f"comparison: {result.markdown}\nchart: {result.chart}")
 
 
 if __name__ == "__main__":

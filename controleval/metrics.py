@@ -4,7 +4,8 @@ With T trials of N tasks of one type and ``S_ij = 1`` when trial j solved task i
 
 * **ASR** = mean over trials of the per-trial success rate (pass@1 averaged);
 * **AgSR** = fraction of tasks solved in at least one trial (pass@T);
-* mean iterations of the successful runs, and tokens and seconds per task (per row).
+* mean iterations of the successful runs, and tokens and seconds per task (per row);
+* **first-design success** = ASR had the budget been one iteration (solved by the first design).
 
 "Overall" pools every row of the run the same way (per-trial rate over all tasks, then
 the mean over trials), which equals the mean of the per-type ASRs when every type has
@@ -71,6 +72,7 @@ class Stats:
     mean_iterations: float | None
     tokens_per_task: float | None
     seconds_per_task: float | None
+    first_design: float | None = None
 
 
 def stats(rows: Sequence[Row], field: str = "success") -> Stats:
@@ -78,17 +80,20 @@ def stats(rows: Sequence[Row], field: str = "success") -> Stats:
     if not rows:
         return Stats(0, 0, 0, None, None, None, None, None)
     by_trial: dict[int, list[bool]] = defaultdict(list)
+    first_by_trial: dict[int, list[bool]] = defaultdict(list)
     by_task: dict[tuple[str, int], bool] = defaultdict(bool)
     for r in rows:
         ok = bool(getattr(r, field))
         by_trial[r.trial].append(ok)
+        first_by_trial[r.trial].append(ok and r.iterations == 1)
         by_task[(r.type, r.id)] |= ok
     asr = statistics.fmean(sum(v) / len(v) for v in by_trial.values()) * 100
+    first = statistics.fmean(sum(v) / len(v) for v in first_by_trial.values()) * 100
     agsr = sum(by_task.values()) / len(by_task) * 100
     won = [r.iterations for r in rows if getattr(r, field)]
     return Stats(len(by_task), len(by_trial), len(rows), asr, agsr, statistics.fmean(won) if won else None,
                  statistics.fmean(r.tokens.get("prompt", 0) + r.tokens.get("completion", 0) for r in rows),
-                 statistics.fmean(r.seconds for r in rows))
+                 statistics.fmean(r.seconds for r in rows), first)
 
 
 def by_type(rows: Iterable[Row], field: str = "success") -> dict[str, Stats]:

@@ -1,8 +1,14 @@
 """Markdown reports and plots of ControlEval runs, in the layout of the paper's tables.
 
-:func:`write_report` renders one or more run directories side by side with the paper's
-reference rows, and writes the convergence plots (PNG) next to the markdown file;
-:func:`compare` is the short per-type ASR table of several runs with differences.
+:func:`write_report` renders one or more run directories side by side and writes the
+convergence plots (PNG) next to the markdown file; :func:`compare` (in
+:mod:`controleval.compare`) sets several runs side by side with differences.
+
+Every run is labelled with its protocol (:func:`run_protocol`): ``paper`` (the model
+writes every design number), ``assisted`` (the prompt carries Python's design table) or
+``none`` (no language model). The paper's GPT-4o reference rows are shown only beside a
+``paper`` run (the paper's PIDtune row also beside a run without an LLM, our pidtune),
+since an assisted score is not the paper's experiment.
 """
 
 from __future__ import annotations
@@ -16,10 +22,44 @@ from typing import Any, Callable, Sequence
 from controleval import metrics
 from controleval.methods import Row
 from controleval.metrics import HEADINGS, OVERALL, Stats
-from controleval.runner import RunError, read_manifest, read_results
+from controleval.runner import read_manifest, read_results
 from controleval.tasks import TASK_TYPES
 
 COLUMNS = list(TASK_TYPES) + [OVERALL]
+PAPER, ASSISTED, NO_LLM = "paper", "assisted", "none"
+
+
+def method_protocol(method: str | None) -> str:
+    """The protocol a method implies when the run recorded none (runs made before the key).
+
+    The loop with Python's design table in its prompt (``controlagent``, ``expert`` and
+    the ablations that keep the table) is ``assisted``; the loop without it
+    (``no-table``, ``no-python``) and the one-call baselines are ``paper``; ``pidtune``
+    uses no language model (``none``). An unknown method gives ``unknown``.
+    """
+    from controleval.methods import METHODS
+
+    m = METHODS.get(method or "")
+    if m is None:
+        return "unknown"
+    if m.kind == "pidtune":
+        return NO_LLM
+    if m.kind == "loop" and m.switches.table and m.switches.python_agent:
+        return ASSISTED
+    return PAPER
+
+
+def run_protocol(manifest: dict[str, Any], rows: Sequence[Row] = ()) -> str:
+    """The protocol of a run: the manifest's ``protocol``, else its rows', else its method's.
+
+    Rows that disagree give ``mixed``.
+    """
+    if manifest.get("protocol"):
+        return str(manifest["protocol"])
+    seen = {str(p) for p in (getattr(r, "protocol", None) for r in rows) if p}
+    if seen:
+        return seen.pop() if len(seen) == 1 else "mixed"
+    return method_protocol(manifest.get("method"))
 
 
 @dataclass(frozen=True)
@@ -36,6 +76,36 @@ class RunData:
         who = "" if m.get("backend") in ("expert", "none") else f" ({m.get('model')}"
         who += f"+{m['adapter']}" if who and m.get("adapter") else ""
         return f"{self.path.name}: {m.get('method')}" + (who + ")" if who else "")
+
+    @property
+    def protocol(self) -> str:
+        """``paper``, ``assisted``, ``none`` (no LLM), ``mixed`` or ``unknown``; see :func:`run_protocol`."""
+        return run_protocol(self.manifest, self.rows)
+
+    @property
+    def tagged(self) -> str:
+        """:attr:`label` with the protocol, as every table row shows it."""
+        return f"{self.label} [{self.protocol}]"
+
+
+def reference_rows(runs: Sequence[RunData], names: Sequence[str] | None = None) -> list[str]:
+    """The paper rows (of ``names``, default all) that may stand beside these runs.
+
+    All of them beside a ``paper`` run; only PIDtune beside a run without an LLM; none
+    beside assisted runs alone.
+    """
+    protocols = {r.protocol for r in runs}
+    allowed = set(metrics.PAPER_ASR) if PAPER in protocols else ({"PIDtune"} if NO_LLM in protocols else set())
+    return [n for n in (metrics.PAPER_ASR if names is None else names) if n in allowed]
+
+
+def reference_note(runs: Sequence[RunData], shown: Sequence[str], wanted: Sequence[str]) -> str:
+    """One sentence saying which paper rows were left out and why ('' when none was)."""
+    left = [n for n in wanted if n not in shown]
+    if not left:
+        return ""
+    return (f"The paper's rows ({', '.join(left)}) are left out: none of these runs used the paper protocol "
+            "(the model writes every design number, no design table in the prompt).")
 
 
 def load_run(path: str | Path) -> RunData:
@@ -60,13 +130,15 @@ def _ours(runs: Sequence[RunData], pick: Callable[[Stats], float | None], field:
     out = []
     for run in runs:
         table = metrics.by_type(run.rows, field)
-        out.append((run.label, [_cell(pick(table[c]) if c in table else None, digits) for c in COLUMNS]))
+        out.append((run.tagged, [_cell(pick(table[c]) if c in table else None, digits) for c in COLUMNS]))
     return out
 
 
-def _paper(rows: dict[str, tuple[float | None, ...]], digits: int = 1) -> list[tuple[str, list[str]]]:
-    return [(f"paper: {name}", [_cell(v, digits) for v in values] + [_cell(metrics.paper_overall(values), digits)])
-            for name, values in rows.items()]
+def _paper(rows: dict[str, tuple[float | None, ...]], digits: int = 1,
+           shown: Sequence[str] | None = None) -> list[tuple[str, list[str]]]:
+    return [(f"paper: {name} [paper]", [_cell(v, digits) for v in values]
+             + [_cell(metrics.paper_overall(values), digits)])
+            for name, values in rows.items() if shown is None or name in shown]
 
 
 def _slug(text: str) -> str:
@@ -129,27 +201,38 @@ def render(runs: Sequence[RunData], plots: dict[str, list[tuple[str, Path]]] | N
     """The markdown text of a report on ``runs`` (``plots``: run label -> (caption, file))."""
     now = _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds")
     parts = [f"# ControlEval report\n\nGenerated {now}.\n"]
-    info = ["| run | method | backend | model | adapter | trials | rows | tasks |", "|---|---|---|---|---|---|---|---|"]
+    info = ["| run | method | protocol | backend | model | adapter | trials | rows | tasks |",
+            "|---|---|---|---|---|---|---|---|---|"]
     for r in runs:
         m = r.manifest
         trials = len({row.trial for row in r.rows})
-        info.append(f"| {r.path.name} | {m.get('method')} | {m.get('backend')} | {m.get('model')} | "
+        info.append(f"| {r.path.name} | {m.get('method')} | {r.protocol} | {m.get('backend')} | {m.get('model')} | "
                     f"{m.get('adapter') or '-'} | {trials} | {len(r.rows)} | {m.get('tasks', {}).get('source')} |")
     parts.append("\n".join(info))
+    shown = reference_rows(runs)
+    note = reference_note(runs, shown, list(metrics.PAPER_ASR))
+    if note:
+        parts.append(note)
+
+    def paper(rows: dict[str, tuple[float | None, ...]], digits: int = 1) -> list[tuple[str, list[str]]]:
+        return _paper(rows, digits, shown)
+
     parts.append("## Average success rate (ASR, %)\n\nMean over trials of the share of tasks solved. Rows marked "
                  "*paper* are the published GPT-4o numbers (5 trials, 50 tasks per type), for reference.\n\n"
-                 + _table("method", _ours(runs, lambda s: s.asr) + _paper(metrics.PAPER_ASR)))
+                 + _table("method", _ours(runs, lambda s: s.asr) + paper(metrics.PAPER_ASR)))
     parts.append("## Solved in at least one trial (AgSR, %)\n\n"
-                 + _table("method", _ours(runs, lambda s: s.agsr) + _paper(metrics.PAPER_AGSR)))
+                 + _table("method", _ours(runs, lambda s: s.agsr) + paper(metrics.PAPER_AGSR)))
+    parts.append("## Solved by the first design (%)\n\n"
+                 + _table("method", _ours(runs, lambda s: s.first_design)))
     parts.append("## Mean iterations of successful runs\n\n"
                  + _table("method", _ours(runs, lambda s: s.mean_iterations, digits=2)
-                          + _paper(metrics.PAPER_ITERATIONS, digits=2)))
+                          + paper(metrics.PAPER_ITERATIONS, digits=2)))
     parts.append("## Cost per task\n\nTokens (prompt + completion) and wall seconds per row.\n\n"
                  + _table("method", [(f"{n} tokens", c) for n, c in _ours(runs, lambda s: s.tokens_per_task, digits=0)]
                           + [(f"{n} seconds", c) for n, c in _ours(runs, lambda s: s.seconds_per_task, digits=3)]))
     parts.append("## With the gain-margin requirement (ASR, %)\n\nThe final design of each row checked again with "
                  "the task's `gain_margin_min` added.\n\n"
-                 + _table("method", _ours(runs, lambda s: s.asr, field="success_gm") + _paper(metrics.PAPER_ASR_GM)))
+                 + _table("method", _ours(runs, lambda s: s.asr, field="success_gm") + paper(metrics.PAPER_ASR_GM)))
     if plots:
         section = ["## Convergence\n\nNormalised errors (SPEC §3) averaged over the tasks of each type at every "
                    "iteration (a finished run keeps its last value), and the ASR each iteration budget would give."]
@@ -175,26 +258,7 @@ def write_report(run_dirs: Sequence[str | Path], out: str | Path | None = None) 
 
 
 def compare(run_dirs: Sequence[str | Path], paper: Sequence[str] = ()) -> str:
-    """Per-type ASR of several runs side by side, with each run's difference to the first.
+    """The markdown comparison of several runs; see :func:`controleval.compare.compare`."""
+    from controleval.compare import compare as _compare
 
-    ``paper`` adds the published rows of those methods (e.g. ``"ControlAgent"``, GPT-4o)
-    as reference columns, after the runs and before the differences.
-    """
-    runs = [load_run(p) for p in run_dirs]
-    tables = [metrics.by_type(r.rows) for r in runs]
-    unknown = [name for name in paper if name not in metrics.PAPER_ASR]
-    if unknown:
-        raise RunError(f"no paper row {unknown[0]!r}; known: {', '.join(metrics.PAPER_ASR)}")
-    refs = {name: dict(zip(COLUMNS, [*metrics.PAPER_ASR[name], metrics.paper_overall(metrics.PAPER_ASR[name])]))
-            for name in paper}
-    head = (["type"] + [r.label for r in runs] + [f"paper: {n}" for n in refs]
-            + [f"Δ {r.path.name}" for r in runs[1:]])
-    lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
-    for t in COLUMNS:
-        vals = [tab[t].asr if t in tab else None for tab in tables]
-        if all(v is None for v in vals):
-            continue
-        diffs = ["-" if v is None or vals[0] is None else f"{v - vals[0]:+.1f}" for v in vals[1:]]
-        ref = [_cell(r[t]) for r in refs.values()]
-        lines.append("| " + " | ".join([t, *(_cell(v) for v in vals), *ref, *diffs]) + " |")
-    return "ASR (%) per task type\n\n" + "\n".join(lines) + "\n"
+    return _compare(run_dirs, paper)

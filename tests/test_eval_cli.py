@@ -54,9 +54,13 @@ def test_report_renders_tables_and_plots(runs, tmp_path):
     text = out.read_text()
     assert "| method | 1st stb fast | mod | slow | 2nd stb fast | mod | slow | 1st ustb | 2nd ustb | delay | higher " \
            "| overall |" in text
-    assert "| expert: expert |" in text and "| paper: PIDtune | 56.0 |" in text
+    assert "| expert: expert [assisted] |" in text and "| pidtune: pidtune [none] |" in text
+    # beside runs without a paper-protocol run, only the paper's PIDtune row (our pidtune has no LLM) stands
+    assert "| paper: PIDtune [paper] | 56.0 |" in text and "paper: ControlAgent" not in text
+    assert "left out: none of these runs used the paper protocol" in text
     assert "## With the gain-margin requirement" in text
     pngs = sorted(p.name for p in out.parent.glob("*.png"))
+    assert "## Solved by the first design (%)" in text
     assert len(pngs) == 4 and all(f"]({p})" in text for p in pngs)
     assert all((out.parent / p).stat().st_size > 10_000 for p in pngs)
 
@@ -64,9 +68,13 @@ def test_report_renders_tables_and_plots(runs, tmp_path):
 def test_compare_shows_differences(runs):
     res = runner.invoke(eval_app, ["compare", str(runs / "expert"), str(runs / "pidtune")])
     assert res.exit_code == 0, res.output
-    assert "| type | expert: expert | pidtune: pidtune | Δ pidtune |" in res.stdout
-    overall = next(line for line in res.stdout.splitlines() if line.startswith("| overall"))
+    assert "| type | expert [assisted] | pidtune [none] | paper: PIDtune | Δ pidtune |" in res.stdout
+    asr = res.stdout.split("## ASR (%) per task type")[1]
+    overall = next(line for line in asr.splitlines() if line.startswith("| overall"))
     assert overall.split("|")[-2].strip().startswith("-")
+    assert "warning" not in res.output  # same tasks, types, limit and trials
+    assert (runs / "expert" / "compare.md").read_text() in res.stdout
+    assert (runs / "expert" / "compare.png").stat().st_size > 10_000
 
 
 @pytest.mark.parametrize("args, message", [

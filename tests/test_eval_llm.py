@@ -36,6 +36,7 @@ def test_controlagent_with_the_embedded_model_runs_and_reports(llm_dirs, tmp_pat
     res = runner.invoke(eval_app, ["report", str(out)])
     assert res.exit_code == 0, res.output
     text = (out / "report.md").read_text()
-    assert "| run: controlagent (smollm2-135m-instruct+controlagent-smollm2-135m) |" in text and "paper: ControlAgent" in text
+    assert "| run: controlagent (smollm2-135m-instruct+controlagent-smollm2-135m) [assisted] |" in text
+    assert "paper: ControlAgent" not in text and "left out" in text  # the paper's rows stand beside paper runs only
     assert (out / "report_run_errors.png").stat().st_size > 10_000
     assert (out / "report_run_budget.png").stat().st_size > 10_000

@@ -154,5 +154,6 @@ def test_finetune_eval_compares_base_and_adapter_on_the_same_tasks(tmp_path: Pat
             for n in manifests]
     assert keys[0] == keys[1] == keys[2] and len(keys[0]) == 2
     table = (out / "compare.md").read_text()
-    assert "| first_order_stable_fast |" in table and "paper: ControlAgent" in table and "| overall |" in table
+    assert "| 1st stb fast |" in table and "| overall |" in table
+    assert "paper: ControlAgent" not in table and "(ControlAgent) are left out" in table  # assisted runs only
     assert res.stdout.strip().endswith(table.strip().splitlines()[-1])

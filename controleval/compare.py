@@ -1,0 +1,231 @@
+"""Several ControlEval runs side by side: per-type tables, a grouped bar chart, and warnings.
+
+:func:`compare` renders the markdown (the runs, then per task type and overall: ASR with
+each later run's difference to the first, AgSR, first-design success, mean iterations,
+tokens and seconds per task); :func:`write_comparison` also writes it and the bar chart
+(ASR per type, one bar per run) to disk. :func:`differences` lists, one line each, what
+makes the runs not directly comparable: another task set, other types, another limit,
+trial count, iteration budget or protocol.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Callable, Sequence
+
+from controleval import metrics
+from controleval.metrics import OVERALL, Stats
+from controleval.report import (COLUMNS, NO_LLM, PAPER, RunData, _cell, load_run, reference_note,
+                                reference_rows)
+from controleval.runner import RunError
+from controleval.tasks import TASK_TYPES
+
+#: Short names of the task types for table rows and chart ticks (unambiguous, unlike the paper's).
+SHORT: dict[str, str] = dict(zip(TASK_TYPES, (
+    "1st stb fast", "1st stb mod", "1st stb slow", "2nd stb fast", "2nd stb mod", "2nd stb slow",
+    "1st ustb", "2nd ustb", "1st delay", "higher"))) | {OVERALL: "overall"}
+
+
+@dataclass
+class Comparison:
+    """A written comparison: the markdown text, where it went, the chart, the warnings."""
+
+    text: str
+    markdown: Path | None = None
+    chart: Path | None = None
+    warnings: list[str] = field(default_factory=list)
+
+
+def run_names(runs: Sequence[RunData]) -> list[str]:
+    """Column names: each run directory's name, numbered where two share one."""
+    names = [r.path.name for r in runs]
+    return [f"{n}#{i + 1}" if names.count(n) > 1 else n for i, n in enumerate(names)]
+
+
+def _limit(run: RunData) -> int | None:
+    """The largest ``--limit`` the run's invocations used (None: all tasks of each type)."""
+    limits = [c.get("limit") for c in run.manifest.get("commands") or []]
+    return None if not limits or None in limits else max(limits)
+
+
+def _per_type_counts(run: RunData) -> dict[str, int]:
+    counts: dict[str, set[int]] = {}
+    for r in run.rows:
+        counts.setdefault(r.type, set()).add(r.id)
+    return {t: len(counts[t]) for t in TASK_TYPES if t in counts}
+
+
+def differences(runs: Sequence[RunData]) -> list[str]:
+    """One line per way the runs differ in what they measured (empty when they agree)."""
+    names = run_names(runs)
+    out: list[str] = []
+
+    def differ(what: str, values: Sequence[Any], show: Callable[[Any], str] = str, why: str = "") -> None:
+        if len({repr(v) for v in values}) > 1:
+            out.append(f"the runs used different {what}: "
+                       + ", ".join(f"{n} {show(v)}" for n, v in zip(names, values)) + (f" ({why})" if why else ""))
+
+    tasks = [r.manifest.get("tasks") or {} for r in runs]
+    differ("task sets", [(t.get("source"), t.get("sha256")) for t in tasks],
+           lambda v: f"{v[0]} ({(v[1] or '?')[:12]})", "per-type scores are over different tasks")
+    counts = [_per_type_counts(r) for r in runs]
+    union = [t for t in TASK_TYPES if any(t in c for c in counts)]
+
+    def types_of(present: tuple[str, ...]) -> str:
+        missing = [SHORT[t] for t in union if t not in present]
+        if not missing:
+            return f"{len(present)} type(s)"
+        if len(present) <= len(missing):
+            return f"{len(present)} type(s) (only {', '.join(SHORT[t] for t in present) or 'none'})"
+        return f"{len(present)} type(s) (without {', '.join(missing)})"
+
+    differ("task types", [tuple(c) for c in counts], types_of, "overall pools different types")
+    common = [t for t in TASK_TYPES if all(t in c for c in counts)]
+    per_type = [tuple(c[t] for t in common) for c in counts]
+    limits = [_limit(r) for r in runs]
+    if len({repr(v) for v in per_type}) > 1 or len(set(limits)) > 1:
+        shown = [f"--limit {'all' if lim is None else lim} ({_range([c[t] for t in common])} per type)"
+                 for lim, c in zip(limits, counts)]
+        out.append("the runs used different limits: " + ", ".join(f"{n} {s}" for n, s in zip(names, shown))
+                   + " (tasks solved on different subsets)")
+    differ("trial counts", [len({row.trial for row in r.rows}) for r in runs], lambda v: f"{v} trial(s)")
+    differ("iteration budgets", [(r.manifest.get("options") or {}).get("max_iter") for r in runs],
+           lambda v: "the agents' own" if v is None else f"--max-iter {v}")
+    llm = [r.protocol for r in runs if r.protocol != NO_LLM]  # a run without an LLM fits beside either
+    if len(set(llm)) > 1:
+        differ("protocols", [r.protocol for r in runs],
+               why="paper: the model writes every design number; assisted: the prompt carries Python's design "
+               "table")
+    return out
+
+
+def _range(values: Sequence[int]) -> str:
+    if not values:
+        return "no tasks"
+    lo, hi = min(values), max(values)
+    return f"{lo}" if lo == hi else f"{lo}-{hi}"
+
+
+def _references(runs: Sequence[RunData], extra: Sequence[str]) -> tuple[list[str], list[str]]:
+    """(paper rows to show, paper rows wanted): the listed methods' own plus ``extra``."""
+    from controleval.methods import METHODS
+
+    wanted = list(extra)
+    for r in runs:
+        method = r.manifest.get("method") or ""
+        name = metrics.PAPER_NAME.get(method)
+        if name is None and r.protocol == PAPER and method in METHODS and METHODS[method].llm \
+                and METHODS[method].kind == "loop":
+            name = "ControlAgent"  # the agent loop under the paper protocol is the paper's experiment
+        if name is not None and r.protocol in (PAPER, NO_LLM) and name not in wanted:
+            wanted.append(name)
+    return reference_rows(runs, wanted), wanted
+
+
+def _type_table(names: Sequence[str], tables: Sequence[dict[str, Stats]], pick: Callable[[Stats], float | None],
+                digits: int = 1, refs: dict[str, dict[str, float | None]] | None = None,
+                diffs: bool = False) -> str:
+    refs = refs or {}
+    head = ["type", *names, *(f"paper: {n}" for n in refs),
+            *(f"Δ {n.rsplit(' [', 1)[0]}" for n in names[1:] if diffs)]
+    lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    for t in COLUMNS:
+        vals = [pick(tab[t]) if t in tab else None for tab in tables]
+        if all(tab.get(t) is None for tab in tables):
+            continue
+        cells = [_cell(v, digits) for v in vals] + [_cell(r.get(t), digits) for r in refs.values()]
+        if diffs:
+            cells += ["-" if v is None or vals[0] is None else f"{v - vals[0]:+.{digits}f}" for v in vals[1:]]
+        lines.append("| " + " | ".join([SHORT.get(t, t) if t != OVERALL else OVERALL, *cells]) + " |")
+    return "\n".join(lines)
+
+
+def render(runs: Sequence[RunData], paper: Sequence[str] = (), chart: Path | None = None,
+           warnings: Sequence[str] | None = None) -> str:
+    """The markdown comparison of ``runs`` (``paper``: extra paper rows asked for)."""
+    unknown = [name for name in paper if name not in metrics.PAPER_ASR]
+    if unknown:
+        raise RunError(f"no paper row {unknown[0]!r}; known: {', '.join(metrics.PAPER_ASR)}")
+    names = [f"{n} [{r.protocol}]" for n, r in zip(run_names(runs), runs)]
+    warnings = differences(runs) if warnings is None else warnings
+    shown, wanted = _references(runs, paper)
+    refs = {n: dict(zip(COLUMNS, [*metrics.PAPER_ASR[n], metrics.paper_overall(metrics.PAPER_ASR[n])]))
+            for n in shown}
+    tables = [metrics.by_type(r.rows) for r in runs]
+    info = ["| run | method | protocol | backend | model | adapter | tasks | trials | rows | ASR % | AgSR % | "
+            "first design % | mean iterations | tokens/task | s/task |", "|" + "---|" * 15]
+    for n, r, tab in zip(run_names(runs), runs, tables):
+        m, s = r.manifest, tab[OVERALL]
+        info.append(f"| {n} | {m.get('method')} | {r.protocol} | {m.get('backend')} | {m.get('model')} | "
+                    f"{m.get('adapter') or '-'} | {(m.get('tasks') or {}).get('source')} | "
+                    f"{len({row.trial for row in r.rows})} | {len(r.rows)} | {_cell(s.asr)} | {_cell(s.agsr)} | "
+                    f"{_cell(s.first_design)} | {_cell(s.mean_iterations, 2)} | {_cell(s.tokens_per_task, 0)} | "
+                    f"{_cell(s.seconds_per_task, 2)} |")
+    parts = ["# ControlEval comparison", "\n".join(info)]
+    if warnings:
+        parts.append("\n".join(f"> warning: {w}" for w in warnings))
+    note = reference_note(runs, shown, wanted)
+    if note:
+        parts.append(note)
+    parts.append("## ASR (%) per task type\n\nMean over trials of the share of tasks solved; Δ is each run "
+                 "minus the first (+ better)." + (" *paper* columns are the published GPT-4o numbers." if refs else "")
+                 + "\n\n" + _type_table(names, tables, lambda s: s.asr, refs=refs, diffs=len(runs) > 1))
+    parts.append("## AgSR (%): solved in at least one trial\n\n" + _type_table(names, tables, lambda s: s.agsr))
+    parts.append("## First-design success (%): solved at iteration 1\n\n"
+                 + _type_table(names, tables, lambda s: s.first_design))
+    parts.append("## Mean iterations of successful runs\n\n"
+                 + _type_table(names, tables, lambda s: s.mean_iterations, digits=2))
+    parts.append("## Tokens per task (prompt + completion)\n\n"
+                 + _type_table(names, tables, lambda s: s.tokens_per_task, digits=0))
+    parts.append("## Seconds per task\n\n" + _type_table(names, tables, lambda s: s.seconds_per_task, digits=2))
+    if chart is not None:
+        parts.append(f"![ASR per task type]({chart.name})")
+    return "\n\n".join(parts) + "\n"
+
+
+def compare(run_dirs: Sequence[str | Path], paper: Sequence[str] = ()) -> str:
+    """The markdown comparison of several run directories (see :func:`render`)."""
+    return render([load_run(p) for p in run_dirs], paper)
+
+
+def plot_asr(runs: Sequence[RunData], path: Path) -> Path:
+    """Grouped bars of ASR: one group per task type present (and overall), one bar per run."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    tables = [metrics.by_type(r.rows) for r in runs]
+    groups = [t for t in COLUMNS if any(t in tab for tab in tables)]
+    width = 0.8 / len(runs)
+    fig, ax = plt.subplots(figsize=(max(6.0, 1.0 + 0.35 * len(groups) * len(runs) + 0.4 * len(groups)), 4.8),
+                           constrained_layout=True)
+    for i, (name, run, tab) in enumerate(zip(run_names(runs), runs, tables)):
+        xs = [g + (i - (len(runs) - 1) / 2) * width for g in range(len(groups))]
+        values = [tab[t].asr if t in tab else None for t in groups]
+        bars = ax.bar(xs, [v or 0.0 for v in values], width * 0.95, label=f"{name} ({run.protocol})")
+        # the value on each bar, so a 0 reads apart from a type the run did not cover (no bar, no label)
+        ax.bar_label(bars, labels=["" if v is None else f"{v:.0f}" for v in values], fontsize=6, padding=1)
+    ax.set_xticks(range(len(groups)), [SHORT.get(t, t).replace(" ", "\n", 1) for t in groups], fontsize=8)
+    ax.set_ylabel("ASR (%)")
+    ax.set_ylim(0, 108)
+    ax.grid(axis="y", alpha=0.3)
+    ax.legend(fontsize=8, loc="upper left", bbox_to_anchor=(1.0, 1.0))
+    ax.set_title("ControlEval ASR per task type")
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
+def write_comparison(run_dirs: Sequence[str | Path], out: str | Path | None = None,
+                     paper: Sequence[str] = ()) -> Comparison:
+    """Write the markdown (default ``compare.md`` in the first run) and ``<stem>.png`` beside it."""
+    runs = [load_run(p) for p in run_dirs]
+    out = Path(out) if out is not None else runs[0].path / "compare.md"
+    out.parent.mkdir(parents=True, exist_ok=True)
+    warnings = differences(runs)
+    chart = plot_asr(runs, out.with_suffix(".png"))
+    text = render(runs, paper, chart, warnings)
+    out.write_text(text, encoding="utf-8")
+    return Comparison(text, out, chart, warnings)
