@@ -27,11 +27,12 @@ def teacher_command(
     seeds: str = typer.Option(..., "--seeds", help="Comma-separated task-generator seeds, e.g. 1000,1001 (never 0, the evaluation set)."),
     out: Path = typer.Option(..., "--out", help="Folder for one run directory per seed."),
     compact: bool = typer.Option(True, "--compact/--full", help="Short design instructions (default) or full ones."),
-    types: Optional[List[str]] = typer.Option(None, "--type", help="Task types (default all)."),
+    types: Optional[str] = typer.Option(None, "--types", help="Comma-separated task types (default all)."),
     limit: Optional[int] = typer.Option(None, "--limit", help="First N tasks of each type."),
     workers: int = typer.Option(1, "--workers"),
     perturb: float = typer.Option(0.4, "--perturb", help="Share of tasks run a second time from a deliberately "
                                   "wrong first bandwidth (not trained on), so traces show recoveries from feedback."),
+    quiet: bool = typer.Option(False, "--quiet", help="No progress bars."),
 ) -> None:
     """Run the rule-based expert on generated tasks and keep its design traces."""
     from controlagent.finetune.data import run_teacher
@@ -42,8 +43,9 @@ def teacher_command(
         _fail(ValueError(f"--seeds must be comma-separated integers, got {seeds!r}"))
         return
     try:
-        for d in run_teacher(seed_list, out, compact=compact, types=types, limit=limit, workers=workers,
-                             perturb=perturb):
+        chosen = [t.strip() for t in types.split(",") if t.strip()] if types else None
+        for d in run_teacher(seed_list, out, compact=compact, types=chosen, limit=limit, workers=workers,
+                             perturb=perturb, progress=not quiet):
             typer.echo(str(d))
     except (ControlAgentError, ValueError) as exc:
         _fail(exc)

@@ -16,10 +16,13 @@ import sys
 from collections import Counter
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Iterable, Sequence, TextIO
+from typing import TYPE_CHECKING, Any, Iterable, Sequence, TextIO
 
 from controlagent.errors import ControlAgentError
 from controlagent.trace import read_trace
+
+if TYPE_CHECKING:
+    from controleval.tasks import Task
 
 #: The seed of the evaluation task set (``controleval.runner.BUILTIN_SEED``); never trained on.
 EVAL_SEED = 0
@@ -27,6 +30,21 @@ EVAL_SEED = 0
 
 class FinetuneError(ControlAgentError):
     """Bad fine-tuning input: a seed, a trace folder, a recipe or a checkpoint."""
+
+
+def perturbed_tasks(tasks: Sequence[Task], share: float, seed: int) -> list[Task]:
+    """The ``round(share * len(tasks))`` tasks of one type that the perturbed pass reruns.
+
+    A seeded choice by task (type, id), so a rerun of the teacher picks the same ones.
+    """
+    if not 0.0 <= share <= 1.0:
+        raise FinetuneError(f"--perturb must be in [0, 1], got {share}")
+
+    def rank(task: Task) -> str:
+        return hashlib.sha256(json.dumps([seed, task.type, task.id]).encode()).hexdigest()
+
+    chosen = {id(t) for t in sorted(tasks, key=rank)[: round(share * len(tasks))]}
+    return [t for t in tasks if id(t) in chosen]
 
 
 def run_teacher(seeds: Sequence[int], out: str | Path, *, compact: bool = True, types: Sequence[str] | None = None,
@@ -39,35 +57,44 @@ def run_teacher(seeds: Sequence[int], out: str | Path, *, compact: bool = True, 
 
     Each ``out/seed-<seed>`` is an ordinary eval run directory (``results.jsonl``,
     ``traces/*.jsonl``, manifest), so it can be resumed and reported like any run.
-    With ``perturb`` > 0 a second pass, ``out/seed-<seed>-perturbed``, runs that share of
-    the tasks again from a deliberately wrong first bandwidth (traced with ``teach: false``
-    and never a training target), so the data also holds prompts with memory and
-    feedback and the expert's recovery from them; the other tasks repeat the clean pass
-    and are deduplicated away.
+    With ``perturb`` > 0 a second pass, ``out/seed-<seed>-perturbed``, reruns that share
+    of the tasks of each type (:func:`perturbed_tasks`, after ``types`` and ``limit``),
+    and only those, each from a deliberately wrong first bandwidth (traced with
+    ``teach: false`` and never a training target; the expert is run with ``perturb=1``
+    on them), so the data also holds prompts with memory and feedback and the expert's
+    recovery from them.
     """
     from controleval.generate import TASKS_PER_TYPE, generate
     from controleval.higher_order import training_tasks
     from controleval.methods import RunConfig
-    from controleval.runner import BUILTIN_SEED, TaskSet, run
+    from controleval.runner import BUILTIN_SEED, TaskSet, run, select_tasks
 
     if not seeds:
         raise FinetuneError("give at least one seed")
     bad = [s for s in seeds if s in (EVAL_SEED, BUILTIN_SEED) or s < 0]
     if bad:
         raise FinetuneError(f"seed {bad[0]} is the evaluation set (or negative); train on other seeds, e.g. 1000+")
+    if not 0.0 <= perturb <= 1.0:
+        raise FinetuneError(f"--perturb must be in [0, 1], got {perturb}")
     stream = sys.stderr if progress is True else (progress or None)
     dirs = []
     for seed in dict.fromkeys(seeds):
         tasks = generate(seed, n or TASKS_PER_TYPE)
         if types is None or "higher_order" in types:
             tasks["higher_order"] = training_tasks(seed, min(n or TASKS_PER_TYPE, limit or TASKS_PER_TYPE))
-        task_set = TaskSet(tasks, f"generated-seed-{seed}")
-        passes = [("", 0.0)] + ([("-perturbed", perturb)] if perturb else [])
-        for suffix, share in passes:
+        command = ["controlagent", "finetune", "teacher", "--seeds", str(seed), "--perturb", str(perturb)]
+        clean = TaskSet(tasks, f"generated-seed-{seed}")
+        passes = [("", clean, types, limit, 0.0)]
+        if perturb:
+            subset = {t: perturbed_tasks(v, perturb, seed) for t, v in select_tasks(tasks, types, limit).items()}
+            subset = {t: v for t, v in subset.items() if v}
+            if subset:  # only the chosen tasks, each perturbed (the expert at perturb=1)
+                passes.append(("-perturbed", TaskSet(subset, clean.source), None, None, 1.0))
+        for suffix, task_set, pass_types, pass_limit, share in passes:
             run_dir = Path(out) / f"seed-{seed}{suffix}"
             config = RunConfig(method="expert", compact=compact, seed=seed, perturb=share)
-            command = ["controlagent", "finetune", "teacher", "--seeds", str(seed), "--perturb", str(perturb)]
-            run(task_set, config, run_dir, types=types, limit=limit, workers=workers, command=command, progress=stream)
+            run(task_set, config, run_dir, types=pass_types, limit=pass_limit, workers=workers, command=command,
+                progress=stream)
             dirs.append(run_dir)
     return dirs
 

@@ -40,6 +40,53 @@ def test_teacher_refuses_the_evaluation_seed(tmp_path: Path) -> None:
         run_teacher([0], tmp_path)
 
 
+def _first_iterations(run_dir: Path) -> dict[tuple[str, int], dict]:
+    out = {}
+    for f in (run_dir / "traces").glob("*.jsonl"):
+        records = [json.loads(line) for line in f.read_text().splitlines()]
+        task = next(r for r in records if r["kind"] == "task")
+        out[(task["type"], task["id"])] = next(r for r in records if r["kind"] == "iteration")
+    return out
+
+
+def test_teacher_perturbed_pass_reruns_exactly_the_perturbed_share(tmp_path: Path) -> None:
+    from typer.testing import CliRunner
+
+    from controlagent.cli import app
+
+    types = "first_order_stable_fast,second_order_unstable"
+    res = CliRunner().invoke(app, ["finetune", "teacher", "--seeds", "1237", "--out", str(tmp_path), "--types", types,
+                                   "--limit", "5", "--perturb", "0.4", "--quiet"])
+    assert res.exit_code == 0, res.output
+    assert res.stderr == ""  # --quiet: no progress bars
+    clean, perturbed = tmp_path / "seed-1237", tmp_path / "seed-1237-perturbed"
+    assert res.stdout.split() == [str(clean), str(perturbed)]
+    first_clean, first_perturbed = _first_iterations(clean), _first_iterations(perturbed)
+    assert len(first_clean) == 10 and all(r.get("teach") is not False for r in first_clean.values())
+    # 40% of the 5 tasks of each type, only those, each one's first answer the deliberate bad start
+    assert sorted(t for t, _ in first_perturbed) == ["first_order_stable_fast"] * 2 + ["second_order_unstable"] * 2
+    assert set(first_perturbed) <= set(first_clean)
+    assert all(r["teach"] is False for r in first_perturbed.values())
+    assert all(first_perturbed[k]["parsed"]["parameter"][0] != first_clean[k]["parsed"]["parameter"][0]
+               for k in first_perturbed)
+    res = CliRunner().invoke(app, ["finetune", "teacher", "--seeds", "1237", "--out", str(tmp_path), "--types", types,
+                                   "--limit", "5", "--quiet"])  # the same command resumes: nothing to redo
+    assert res.exit_code == 0, res.output
+    assert len((perturbed / "results.jsonl").read_text().splitlines()) == 4
+
+
+def test_perturbed_share_is_exact_and_seeded() -> None:
+    from controleval.generate import generate
+    from controlagent.finetune.data import perturbed_tasks
+
+    tasks = generate(1238, 50)["first_order_unstable"]
+    chosen = perturbed_tasks(tasks, 0.4, 1238)
+    assert len(chosen) == 20 and chosen == perturbed_tasks(tasks, 0.4, 1238)
+    assert chosen != perturbed_tasks(tasks, 0.4, 1239) and perturbed_tasks(tasks, 0.0, 1) == []
+    with pytest.raises(FinetuneError, match="--perturb"):
+        perturbed_tasks(tasks, 1.5, 1)
+
+
 def test_teacher_traces_become_a_dataset(tmp_path: Path) -> None:
     pytest.importorskip("datasets")
     from controlagent.finetune.data import build_dataset
