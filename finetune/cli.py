@@ -75,7 +75,8 @@ def train_command(
     max_steps: Optional[int] = typer.Option(None, "--max-steps", help="Override the recipe's step count."),
     out: Optional[Path] = typer.Option(None, "--out", help="Override the recipe's output folder."),
     dataset: Optional[Path] = typer.Option(None, "--dataset", help="Override the recipe's dataset."),
-    resume: bool = typer.Option(False, "--resume", help="Continue from the latest checkpoint in the output folder."),
+    resume: bool = typer.Option(False, "--resume", help="Continue from the newest saved state in the output folder "
+                                "(checkpoint-N, checkpoint-last of an interrupted run, or final)."),
 ) -> None:
     """Train a LoRA adapter (CPU by default; a CUDA GPU when there is one)."""
     from controlagent.finetune.train import Recipe, train
@@ -89,6 +90,9 @@ def train_command(
         if dataset is not None:
             recipe.dataset = str(dataset.resolve())
         typer.echo(str(train(recipe, resume=resume)))
+    except KeyboardInterrupt:
+        typer.echo("interrupted; continue with the same command and --resume", err=True)
+        raise typer.Exit(130) from None
     except ControlAgentError as exc:
         _fail(exc)
 

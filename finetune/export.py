@@ -100,14 +100,20 @@ def export(checkpoint: str | Path, out: str | Path, dtype: str = "f16") -> Path:
 
 
 def provenance(name: str, adapter: str | Path, checkpoint: str | Path) -> dict[str, Any]:
-    """Where an exported adapter came from: file hash, base, recipe, data, training record."""
+    """Where an exported adapter came from: file hash, base, recipe, data, training record.
+
+    The training record covers every segment of a resumed run: ``train_seconds`` in all,
+    ``segments`` (start step, end step, seconds), the last ten training losses, and the
+    validation loss at each checkpoint (``val_losses``) and at the end (``final_val_loss``).
+    """
     from controlagent.models import sha256_file
 
     meta = json.loads((Path(checkpoint) / META).read_text("utf-8"))
     stats = (meta.get("dataset") or {}).get("stats") or {}
     return {"name": name, "file": Path(adapter).name, "sha256": sha256_file(Path(adapter)), "base": meta["base"],
             "base_sha256": meta["base_sha256"], "step": meta["step"], "final_losses": meta.get("losses", [])[-10:],
-            "train_seconds": meta.get("train_seconds"), "recipe": meta["recipe"],
+            "final_val_loss": meta.get("val_loss"), "val_losses": meta.get("val_losses", []),
+            "train_seconds": meta.get("train_seconds"), "segments": meta.get("segments"), "recipe": meta["recipe"],
             "teacher_seeds": stats.get("teacher_seeds", []), "dataset": meta["dataset"]}
 
 

@@ -8,13 +8,20 @@ torch, transformers and peft are imported here, never at ``controlagent --help``
 
 from __future__ import annotations
 
+import contextlib
+import functools
 import json
 import math
 import os
 import random
+import shutil
+import signal
 import sys
+import threading
 import time
 import tomllib
+import warnings
+from collections.abc import Iterator
 from dataclasses import asdict, dataclass, field, fields
 from pathlib import Path
 from typing import Any, TextIO
@@ -23,6 +30,15 @@ from controlagent.finetune.data import FinetuneError
 
 META = "controlagent.json"
 DEFAULT_TARGETS = ("q_proj", "k_proj", "v_proj", "o_proj")
+#: The state at the last step of an interrupted segment (Ctrl-C, SIGTERM); ``--resume`` takes the newest state.
+LAST = "checkpoint-last"
+#: Third-party warnings that say nothing about the run; silenced inside :func:`train` only.
+KNOWN_WARNINGS = (
+    r"Could not find a config file in .* - will assume that the vocabulary was not modified",
+    r".*`torch_dtype` is deprecated",
+    r".*loss_type=None.*",
+    r".*use_cache=True.* is incompatible with gradient checkpointing",
+)
 
 
 @dataclass
@@ -49,6 +65,8 @@ class Recipe:
     final_lr_fraction: float = 0.1
     split: str = "train"
     limit: int = 0  # first N training examples only (0: all)
+    val_split: str = "validation"  # loss reported at each checkpoint and at the end ("": none)
+    val_limit: int = 0  # first N validation examples only (0: all)
 
     @classmethod
     def load(cls, path: str | Path) -> "Recipe":
@@ -102,7 +120,9 @@ def load_base(name: str) -> tuple[Any, Any]:
     return model, resolved
 
 
-def _encode_dataset(recipe: Recipe, renderer: Any) -> list[dict[str, list[int]]]:
+def _encode_dataset(recipe: Recipe, renderer: Any, split: str | None = None,
+                    required: bool = True) -> list[dict[str, list[int]]]:
+    """The encoded examples of one split (default the training one); [] for a missing optional split."""
     import datasets
 
     if not recipe.dataset:
@@ -111,12 +131,23 @@ def _encode_dataset(recipe: Recipe, renderer: Any) -> list[dict[str, list[int]]]
         dd = datasets.load_from_disk(recipe.dataset)
     except (FileNotFoundError, ValueError) as exc:
         raise FinetuneError(f"cannot load dataset {recipe.dataset}: {exc}") from None
-    ds = dd[recipe.split] if isinstance(dd, datasets.DatasetDict) else dd
+    split = split or recipe.split
+    if isinstance(dd, datasets.DatasetDict):
+        if split not in dd:
+            if required:
+                raise FinetuneError(f"dataset {recipe.dataset} has no {split!r} split (it has {', '.join(dd)})")
+            return []
+        ds = dd[split]
+    elif required:
+        ds = dd
+    else:
+        return []
     rows = list(ds)
-    if recipe.limit:
-        rows = rows[: recipe.limit]
+    cap = recipe.limit if required else recipe.val_limit
+    if cap:
+        rows = rows[:cap]
     encoded = [e for e in (renderer.encode(r["messages"], recipe.max_len) for r in rows) if e is not None]
-    if not encoded:
+    if not encoded and required:
         raise FinetuneError(f"no example of {recipe.dataset} fits max_len={recipe.max_len}")
     return encoded
 
@@ -163,15 +194,60 @@ def _collate(items: list[dict[str, list[int]]], pad: int) -> dict[str, Any]:
     return {"input_ids": ids, "labels": labels, "attention_mask": mask}
 
 
-def _meta(recipe: Recipe, resolved: Any, model: Any, step: int, losses: list[float],
-          seconds: float | None = None) -> dict[str, Any]:
+def validation_loss(model: Any, data: list[dict[str, list[int]]], batch_size: int, pad: int,
+                    device: Any) -> float | None:
+    """Mean loss per answer token over ``data`` (no gradient, dropout off); None without data."""
+    import torch
+
+    if not data:
+        return None
+    was_training = model.training
+    model.eval()
+    order = sorted(range(len(data)), key=lambda i: len(data[i]["input_ids"]))  # little padding
+    total, count = 0.0, 0
+    try:
+        with torch.no_grad():
+            for i in range(0, len(order), batch_size):
+                batch = _collate([data[j] for j in order[i: i + batch_size]], pad)
+                n = int((batch["labels"][:, 1:] != -100).sum())  # the tokens the (shifted) loss averages over
+                loss = model(**{k: v.to(device) for k, v in batch.items()}).loss
+                total += float(loss) * n
+                count += n
+    finally:
+        model.train(was_training)
+    return total / count if count else None
+
+
+@dataclass
+class History:
+    """What a training run did over all its segments (a resumed run continues it)."""
+
+    losses: list[float] = field(default_factory=list)  # one per step, from step 1
+    val_losses: list[dict[str, float]] = field(default_factory=list)  # {"step", "loss"}
+    segments: list[dict[str, float]] = field(default_factory=list)  # {"start", "end", "seconds"}
+
+    @property
+    def seconds(self) -> float:
+        return sum(s["seconds"] for s in self.segments)
+
+    @classmethod
+    def from_meta(cls, meta: dict[str, Any]) -> "History":
+        segments = meta.get("segments")
+        if segments is None:  # a checkpoint written before histories were kept
+            segments = [{"start": 0, "end": meta.get("step", 0), "seconds": meta.get("train_seconds") or 0.0}]
+        return cls(list(meta.get("losses", [])), list(meta.get("val_losses", [])), list(segments))
+
+
+def _meta(recipe: Recipe, resolved: Any, model: Any, step: int, history: History) -> dict[str, Any]:
     from controlagent.models import sha256_file
 
     cfg = model.config
     stats = Path(recipe.dataset) / "stats.json"
     return {
         "base": resolved.name, "base_sha256": sha256_file(Path(resolved.path)), "step": step,
-        "recipe": asdict(recipe), "losses": losses[-50:], "train_seconds": seconds,
+        "recipe": asdict(recipe), "losses": history.losses, "train_seconds": round(history.seconds, 3),
+        "segments": history.segments, "val_losses": history.val_losses,
+        "val_loss": history.val_losses[-1]["loss"] if history.val_losses else None,
         "dataset": {"path": recipe.dataset,
                     "stats": json.loads(stats.read_text("utf-8")) if stats.is_file() else None},
         "architecture": {"n_head": cfg.num_attention_heads, "n_head_kv": cfg.num_key_value_heads,
@@ -181,28 +257,115 @@ def _meta(recipe: Recipe, resolved: Any, model: Any, step: int, losses: list[flo
 
 
 def _save(model: Any, optimizer: Any, where: Path, meta: dict[str, Any]) -> None:
+    """Write a checkpoint atomically: into a hidden folder, then renamed over ``where``."""
     import torch
 
-    where.mkdir(parents=True, exist_ok=True)
-    model.save_pretrained(str(where))
-    torch.save({"optimizer": optimizer.state_dict(), "step": meta["step"]}, where / "optimizer.pt")
-    (where / META).write_text(json.dumps(meta, indent=2) + "\n", encoding="utf-8")
+    tmp, old = where.with_name(f".{where.name}.tmp"), where.with_name(f".{where.name}.old")
+    shutil.rmtree(tmp, ignore_errors=True)
+    tmp.mkdir(parents=True)
+    model.save_pretrained(str(tmp))
+    torch.save({"optimizer": optimizer.state_dict(), "step": meta["step"]}, tmp / "optimizer.pt")
+    (tmp / META).write_text(json.dumps(meta, indent=2) + "\n", encoding="utf-8")
+    shutil.rmtree(old, ignore_errors=True)
+    if where.exists():
+        os.replace(where, old)
+    os.replace(tmp, where)
+    shutil.rmtree(old, ignore_errors=True)
+
+
+def _checkpoint_step(path: Path) -> int | None:
+    """The step a complete checkpoint folder holds (None when it is not one)."""
+    if not all((path / f).is_file() for f in (META, "optimizer.pt", "adapter_model.safetensors")):
+        return None
+    try:
+        return int(json.loads((path / META).read_text("utf-8"))["step"])
+    except (OSError, ValueError, KeyError, TypeError):
+        return None
 
 
 def latest_checkpoint(out: Path) -> Path | None:
-    steps = sorted((int(p.name.split("-")[1]), p) for p in out.glob("checkpoint-*") if (p / META).is_file())
-    return steps[-1][1] if steps else None
+    """The newest saved state under ``out``: ``checkpoint-N``, ``checkpoint-last`` or ``final``.
+
+    A checkpoint folder was left behind at the step it was written; ``checkpoint-last``
+    holds an interrupted segment's last step and ``final`` the end of a finished one.
+    """
+    found = [(step, p) for p in [*out.glob("checkpoint-*"), out / "final"]
+             if p.is_dir() and (step := _checkpoint_step(p)) is not None]
+    return max(found, key=lambda sp: (sp[0], sp[1].name == "final"))[1] if found else None
+
+
+@contextlib.contextmanager
+def quiet_libraries() -> Iterator[None]:
+    """Silence the known third-party warnings, transformers' info logging and its progress bars.
+
+    Scoped: filters, verbosity and progress bars are restored on exit.
+    """
+    from transformers.utils import logging as hf_logging
+
+    verbosity, bars = hf_logging.get_verbosity(), hf_logging.is_progress_bar_enabled()
+    patched = None
+    try:
+        from transformers import modeling_gguf_pytorch_utils as gguf_utils  # its own tqdm bar
+
+        patched = (gguf_utils, gguf_utils.tqdm)
+        gguf_utils.tqdm = functools.partial(gguf_utils.tqdm, disable=True)
+    except (ImportError, AttributeError):
+        pass
+    with warnings.catch_warnings():
+        for pattern in KNOWN_WARNINGS:
+            warnings.filterwarnings("ignore", message=pattern)
+        hf_logging.set_verbosity_error()
+        hf_logging.disable_progress_bar()
+        try:
+            yield
+        finally:
+            hf_logging.set_verbosity(verbosity)
+            if bars:
+                hf_logging.enable_progress_bar()
+            if patched is not None:
+                patched[0].tqdm = patched[1]
+
+
+@contextlib.contextmanager
+def _stop_requests() -> Iterator[threading.Event]:
+    """An event set by the first SIGINT/SIGTERM (a second SIGINT interrupts at once)."""
+    stop = threading.Event()
+    if threading.current_thread() is not threading.main_thread():
+        yield stop
+        return
+
+    def handler(signum: int, frame: Any) -> None:
+        if stop.is_set() and signum == signal.SIGINT:
+            raise KeyboardInterrupt
+        stop.set()
+
+    previous = {s: signal.signal(s, handler) for s in (signal.SIGINT, signal.SIGTERM)}
+    try:
+        yield stop
+    finally:
+        for s, h in previous.items():
+            signal.signal(s, h)
 
 
 def train(recipe: Recipe, *, resume: bool = False, progress: TextIO | None | bool = True) -> Path:
-    """Train the LoRA adapter; returns ``out/final`` (a peft adapter folder plus ``controlagent.json``)."""
+    """Train the LoRA adapter; returns ``out/final`` (a peft adapter folder plus ``controlagent.json``).
+
+    The validation split's loss is computed at every checkpoint and at the end. With
+    ``resume`` the newest saved state (:func:`latest_checkpoint`) is continued, and its
+    loss history and training time are carried on. A first Ctrl-C (or SIGTERM) stops at
+    the end of the current step, saves ``checkpoint-last`` and raises ``KeyboardInterrupt``.
+    """
+    with quiet_libraries():
+        return _train(recipe, resume, sys.stderr if progress is True else (progress or None))
+
+
+def _train(recipe: Recipe, resume: bool, progress: TextIO | None) -> Path:
     import torch
     from peft import LoraConfig, get_peft_model, set_peft_model_state_dict
     from safetensors.torch import load_file
 
     from controlagent.finetune.prompt import PromptRenderer
 
-    progress = sys.stderr if progress is True else (progress or None)
     torch.manual_seed(recipe.seed)
     random.seed(recipe.seed)
     world = int(os.environ.get("WORLD_SIZE", "1"))  # set by `accelerate launch` / torchrun
@@ -220,8 +383,12 @@ def train(recipe: Recipe, *, resume: bool = False, progress: TextIO | None | boo
 
     renderer = PromptRenderer(recipe.base)
     data = _encode_dataset(recipe, renderer)
+    val = _encode_dataset(recipe, renderer, recipe.val_split, required=False) if recipe.val_split and main else []
     pad = renderer.eos_id
     renderer.close()
+    if progress and main and not val:
+        why = f"the dataset has no {recipe.val_split!r} split" if recipe.val_split else "val_split is empty"
+        print(f"{why}: no validation loss", file=progress, flush=True)
 
     lr_factor(recipe, 0, 1)  # a bad schedule fails before the model loads
     model, resolved = load_base(recipe.base)
@@ -235,51 +402,72 @@ def train(recipe: Recipe, *, resume: bool = False, progress: TextIO | None | boo
     per_epoch = math.ceil(len(data) / (recipe.batch_size * world))
     total = recipe.max_steps or max(1, math.ceil(per_epoch * recipe.epochs))
     step = 0
-    if resume:
-        ck = latest_checkpoint(out)
-        if ck is not None:
-            set_peft_model_state_dict(model, load_file(str(ck / "adapter_model.safetensors")))
-            state = torch.load(ck / "optimizer.pt", weights_only=True)
-            optimizer.load_state_dict(state["optimizer"])
-            step = int(state["step"])
-            if progress:
-                print(f"resumed from {ck} at step {step}", file=progress, flush=True)
+    history = History()
+    for stale in [*out.glob(".*.tmp"), *out.glob(".*.old")]:
+        shutil.rmtree(stale, ignore_errors=True)
+    if not resume:
+        shutil.rmtree(out / LAST, ignore_errors=True)  # an older run's interrupted state is not this run's
+    ck = latest_checkpoint(out) if resume else None
+    if ck is not None:
+        set_peft_model_state_dict(model, load_file(str(ck / "adapter_model.safetensors")))
+        state = torch.load(ck / "optimizer.pt", weights_only=True)
+        optimizer.load_state_dict(state["optimizer"])
+        step = int(state["step"])
+        history = History.from_meta(json.loads((ck / META).read_text("utf-8")))
+        if progress:
+            print(f"resumed from {ck} at step {step}", file=progress, flush=True)
+        if ck.name == "final" and step >= total:
+            return ck  # nothing left to train
     resumed = step  # a fresh scheduler counts from 0; the schedule continues where the run stopped
     schedule = torch.optim.lr_scheduler.LambdaLR(optimizer, lambda s: lr_factor(recipe, s + resumed, total))
     bare = model
     if acc:
         model, optimizer = acc.prepare(model, optimizer)
+    history.segments.append({"start": step, "end": step, "seconds": 0.0})
+    start, first = time.perf_counter(), step
 
-    def save(where: Path) -> None:
+    def save(where: Path, score: bool = True) -> None:
         if acc:
             acc.wait_for_everyone()
         if main:
-            _save(bare, optimizer, where, _meta(recipe, resolved, bare, step, losses, time.perf_counter() - start))
+            history.segments[-1].update(end=step, seconds=round(time.perf_counter() - start, 3))
+            if score and val and not (history.val_losses and history.val_losses[-1]["step"] == step):
+                loss = validation_loss(bare, val, recipe.batch_size, pad, device)
+                history.val_losses.append({"step": step, "loss": loss})
+                if progress and loss is not None:
+                    print(f"step {step}/{total} val_loss {loss:.4f} ({len(val)} validation examples)",
+                          file=progress, flush=True)
+            _save(bare, optimizer, where, _meta(recipe, resolved, bare, step, history))
 
     model.train()
-    losses: list[float] = []
-    start, first = time.perf_counter(), step
-    while step < total:
-        epoch, offset = divmod(step, per_epoch)
-        batches = _batches(lengths, recipe.batch_size, recipe.seed, epoch)
-        batch_ids = batches[(offset * world + rank) % len(batches)]  # each process its own batch
-        batch = {k: v.to(device) for k, v in _collate([data[i] for i in batch_ids], pad).items()}
-        loss = model(**batch).loss
-        if acc:
-            acc.backward(loss)
-        else:
-            loss.backward()
-        optimizer.step()
-        schedule.step()
-        optimizer.zero_grad(set_to_none=True)
-        step += 1
-        losses.append(float(loss.detach()))
-        if progress:
-            rate = (time.perf_counter() - start) / (step - first)
-            print(f"step {step}/{total} loss {losses[-1]:.4f} lr {schedule.get_last_lr()[0]:.2e} "
-                  f"eta {rate * (total - step):.0f}s", file=progress, flush=True)
-        if recipe.checkpoint_every and step % recipe.checkpoint_every == 0 and step < total:
-            save(out / f"checkpoint-{step}")
+    with _stop_requests() as stop:
+        while step < total:
+            if stop.is_set():
+                save(out / LAST, score=False)
+                if progress:
+                    print(f"interrupted at step {step}/{total}; saved {out / LAST}; continue with --resume",
+                          file=progress, flush=True)
+                raise KeyboardInterrupt
+            epoch, offset = divmod(step, per_epoch)
+            batches = _batches(lengths, recipe.batch_size, recipe.seed, epoch)
+            batch_ids = batches[(offset * world + rank) % len(batches)]  # each process its own batch
+            batch = {k: v.to(device) for k, v in _collate([data[i] for i in batch_ids], pad).items()}
+            loss = model(**batch).loss
+            if acc:
+                acc.backward(loss)
+            else:
+                loss.backward()
+            optimizer.step()
+            schedule.step()
+            optimizer.zero_grad(set_to_none=True)
+            step += 1
+            history.losses.append(float(loss.detach()))
+            if progress:
+                rate = (time.perf_counter() - start) / (step - first)
+                print(f"step {step}/{total} loss {history.losses[-1]:.4f} lr {schedule.get_last_lr()[0]:.2e} "
+                      f"eta {rate * (total - step):.0f}s", file=progress, flush=True)
+            if recipe.checkpoint_every and step % recipe.checkpoint_every == 0 and step < total:
+                save(out / f"checkpoint-{step}")
     final = out / "final"
     save(final)
     return final

@@ -1,0 +1,171 @@
+"""finetune train: validation loss, resume from the newest state, one history across segments, quiet libraries.
+
+The training loop, checkpoints, resume and export run for real; only the base model is a
+tiny random Llama with SmolLM2's vocabulary (loading the real 135M one takes a minute
+here), while prompts are rendered and tokenized by llama.cpp from the real GGUF.
+"""
+
+# ruff: noqa: F401, F811  (pytest fixtures are imported from llm_fixtures by name)
+
+from __future__ import annotations
+
+import json
+import logging
+import os
+import signal
+import warnings
+from pathlib import Path
+from typing import Any
+
+import pytest
+from llm_fixtures import SMOLLM2, isolated_home, needs_llama_cpp
+
+for _module in ("torch", "transformers", "peft", "datasets", "safetensors"):
+    pytest.importorskip(_module)
+
+from controlagent.finetune import train as T  # noqa: E402
+from controlagent.finetune.data import build_dataset, run_teacher  # noqa: E402
+
+
+def tiny_base(name: str) -> tuple[Any, Any]:
+    """A 2-layer random Llama with the base's vocabulary, plus the real resolved base."""
+    import torch
+    from transformers import LlamaConfig, LlamaForCausalLM
+
+    from controlagent.models import resolve_model
+
+    torch.manual_seed(0)
+    config = LlamaConfig(vocab_size=49152, hidden_size=16, intermediate_size=32, num_hidden_layers=2,
+                         num_attention_heads=2, num_key_value_heads=1, max_position_embeddings=2048)
+    return LlamaForCausalLM(config), resolve_model(name)
+
+
+@pytest.fixture(scope="module")
+def dataset(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    needs_llama_cpp()
+    root = tmp_path_factory.mktemp("sft")
+    (run_dir,) = run_teacher([1241], root / "teacher", types=["first_order_stable_fast", "second_order_unstable"],
+                             limit=4, perturb=0, progress=False)
+    build_dataset([run_dir], root / "data", validation=0.25, seed=1)
+    return root / "data"
+
+
+@pytest.fixture()
+def tiny(monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.setattr(T, "load_base", tiny_base)
+
+
+def _recipe(dataset: Path, out: Path, **kw: Any) -> T.Recipe:
+    base = dict(base=SMOLLM2, dataset=str(dataset), out=str(out), r=2, alpha=4.0, dropout=0.0, lr=1e-2,
+                batch_size=2, max_steps=6, max_len=768, checkpoint_every=2, seed=0)
+    return T.Recipe(**{**base, **kw})
+
+
+def _meta(folder: Path) -> dict[str, Any]:
+    return json.loads((folder / T.META).read_text())
+
+
+class InterruptAt:
+    """A progress stream that sends this process SIGINT once a given line is printed."""
+
+    def __init__(self, marker: str) -> None:
+        self.marker, self.text = marker, ""
+
+    def write(self, text: str) -> int:
+        self.text += text
+        if self.marker in text:
+            os.kill(os.getpid(), signal.SIGINT)
+        return len(text)
+
+    def flush(self) -> None:
+        pass
+
+
+def test_interrupted_run_resumes_from_its_last_step_with_one_history(dataset: Path, tmp_path: Path,
+                                                                     tiny: None) -> None:
+    whole = T.train(_recipe(dataset, tmp_path / "whole"), progress=False)
+    stream = InterruptAt("step 3/6 loss")
+    with pytest.raises(KeyboardInterrupt):
+        T.train(_recipe(dataset, tmp_path / "cut"), progress=stream)
+    assert "interrupted at step 3/6" in stream.text and "step 2/6 val_loss" in stream.text
+    last = tmp_path / "cut" / T.LAST
+    assert _meta(last)["step"] == 3 and len(_meta(last)["losses"]) == 3
+    assert _meta(tmp_path / "cut" / "checkpoint-2")["step"] == 2
+    assert T.latest_checkpoint(tmp_path / "cut") == last  # newer than the numbered checkpoint-2
+    assert signal.getsignal(signal.SIGINT) is signal.default_int_handler  # the handler is restored
+
+    log = InterruptAt("never")
+    final = T.train(_recipe(dataset, tmp_path / "cut"), resume=True, progress=log)
+    assert f"resumed from {last} at step 3" in log.text
+    meta, ref = _meta(final), _meta(whole)
+    assert meta["step"] == 6 and len(meta["losses"]) == 6
+    # no dropout: the resumed run is the uninterrupted one, step for step
+    assert meta["losses"] == pytest.approx(ref["losses"], rel=1e-4, abs=1e-6)
+    assert [s["start"] for s in meta["segments"]] == [0, 3] and [s["end"] for s in meta["segments"]] == [3, 6]
+    assert meta["train_seconds"] == pytest.approx(sum(s["seconds"] for s in meta["segments"]), abs=0.01)
+    assert meta["train_seconds"] > meta["segments"][1]["seconds"] > 0
+    assert [v["step"] for v in meta["val_losses"]] == [2, 4, 6] == [v["step"] for v in ref["val_losses"]]
+    assert meta["val_loss"] == pytest.approx(ref["val_loss"], rel=1e-4) and meta["val_loss"] > 0
+    assert T.latest_checkpoint(tmp_path / "cut") == final
+    assert T.train(_recipe(dataset, tmp_path / "cut"), resume=True, progress=False) == final  # nothing left
+    assert len(_meta(final)["segments"]) == 2
+    # a longer run continues from final
+    longer = T.train(_recipe(dataset, tmp_path / "cut", max_steps=8), resume=True, progress=False)
+    assert _meta(longer)["step"] == 8 and len(_meta(longer)["losses"]) == 8
+    assert not list((tmp_path / "cut").glob(".*"))  # no temporary folder left behind
+
+    from controlagent.finetune.export import export, provenance
+
+    adapter = export(longer, tmp_path / "a.gguf")
+    record = provenance("a", adapter, longer)
+    assert record["final_val_loss"] == _meta(longer)["val_loss"] and len(record["val_losses"]) == 4
+    assert record["train_seconds"] == _meta(longer)["train_seconds"] and len(record["segments"]) == 3
+    assert record["final_losses"] == _meta(longer)["losses"][-8:][-10:]
+
+
+def test_validation_loss_is_the_token_mean_and_ignores_padding(dataset: Path, tiny: None) -> None:
+    import torch
+
+    from controlagent.finetune.prompt import PromptRenderer
+
+    renderer = PromptRenderer(SMOLLM2)
+    val = T._encode_dataset(_recipe(dataset, Path("x")), renderer, "validation", required=False)
+    pad = renderer.eos_id
+    renderer.close()
+    assert len(val) >= 2
+    model, _ = tiny_base(SMOLLM2)
+    total = count = 0.0
+    with torch.no_grad():
+        for item in val:
+            ids = torch.tensor([item["input_ids"]])
+            labels = torch.tensor([item["labels"]])
+            n = int((labels[:, 1:] != -100).sum())
+            total += float(model(input_ids=ids, labels=labels).loss) * n
+            count += n
+    for batch_size in (1, 3):
+        assert T.validation_loss(model, val, batch_size, pad, "cpu") == pytest.approx(total / count, rel=1e-5)
+    assert T.validation_loss(model, [], 2, pad, "cpu") is None
+    assert T._encode_dataset(_recipe(dataset, Path("x")), None, "test", required=False) == []
+
+
+def test_a_run_without_validation_split_says_so(dataset: Path, tmp_path: Path, tiny: None) -> None:
+    log = InterruptAt("never")
+    final = T.train(_recipe(dataset, tmp_path / "r", max_steps=1, val_split=""), progress=log)
+    assert "no validation loss" in log.text and _meta(final)["val_loss"] is None
+
+
+def test_third_party_noise_is_silenced_inside_train_only() -> None:
+    from transformers.utils import logging as hf_logging
+
+    before = (hf_logging.get_verbosity(), hf_logging.is_progress_bar_enabled(), list(warnings.filters))
+    with warnings.catch_warnings(record=True) as seen:
+        warnings.simplefilter("always")
+        with T.quiet_libraries():
+            warnings.warn("Could not find a config file in /x - will assume that the vocabulary was not modified.",
+                          UserWarning)
+            warnings.warn("something else", UserWarning)
+            assert hf_logging.get_verbosity() == logging.ERROR and not hf_logging.is_progress_bar_enabled()
+        warnings.warn("Could not find a config file in /y - will assume that the vocabulary was not modified.",
+                      UserWarning)
+    assert [str(w.message)[:20] for w in seen] == ["something else", "Could not find a con"]
+    assert (hf_logging.get_verbosity(), hf_logging.is_progress_bar_enabled(), list(warnings.filters)) == before
