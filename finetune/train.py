@@ -327,10 +327,14 @@ def quiet_libraries() -> Iterator[None]:
 
 
 @contextlib.contextmanager
-def _stop_requests() -> Iterator[threading.Event]:
-    """An event set by the first SIGINT/SIGTERM (a second SIGINT interrupts at once)."""
+def _stop_requests(enabled: bool = True) -> Iterator[threading.Event]:
+    """An event set by the first SIGINT/SIGTERM (a second SIGINT interrupts at once).
+
+    Off (signals keep their handlers) outside the main thread and when ``enabled`` is false:
+    data-parallel processes could notice a signal at different steps and wait on each other.
+    """
     stop = threading.Event()
-    if threading.current_thread() is not threading.main_thread():
+    if not enabled or threading.current_thread() is not threading.main_thread():
         yield stop
         return
 
@@ -440,7 +444,7 @@ def _train(recipe: Recipe, resume: bool, progress: TextIO | None) -> Path:
             _save(bare, optimizer, where, _meta(recipe, resolved, bare, step, history))
 
     model.train()
-    with _stop_requests() as stop:
+    with _stop_requests(enabled=acc is None) as stop:
         while step < total:
             if stop.is_set():
                 save(out / LAST, score=False)
