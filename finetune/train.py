@@ -33,11 +33,9 @@ DEFAULT_TARGETS = ("q_proj", "k_proj", "v_proj", "o_proj")
 #: The state at the last step of an interrupted segment (Ctrl-C, SIGTERM); ``--resume`` takes the newest state.
 LAST = "checkpoint-last"
 #: Third-party warnings that say nothing about the run; silenced inside :func:`train` only.
+#: (peft warns at every save that a base loaded from a GGUF folder has no config file.)
 KNOWN_WARNINGS = (
     r"Could not find a config file in .* - will assume that the vocabulary was not modified",
-    r".*`torch_dtype` is deprecated",
-    r".*loss_type=None.*",
-    r".*use_cache=True.* is incompatible with gradient checkpointing",
 )
 
 
