@@ -15,7 +15,7 @@ import typer
 from controlagent import cli_options as opt
 from controlagent.cli_errors import cli_command
 from controlagent.errors import ControlAgentError
-from controlagent.outputs import out_dir_arg, out_file_arg, write_text
+from controlagent.outputs import out_dir_arg, out_file_arg
 
 eval_app = typer.Typer(help="Run the ControlEval benchmark and report its scores.", no_args_is_help=True,
                        add_completion=False)
@@ -109,24 +109,23 @@ def report_command(
 @cli_command
 def compare_command(
     runs: List[Path] = typer.Argument(..., help="Two or more run directories; differences are to the first."),
-    out: Optional[Path] = typer.Option(None, "--out", parser=out_file_arg, help="Also write the table to this file."),
+    out: Optional[Path] = typer.Option(None, "--out", parser=out_file_arg, help="Markdown file, the bar chart goes "
+                                       "beside it as .png (default: RUNDIR/compare.md of the first run)."),
 ) -> None:
-    """Per-type ASR of several runs side by side, with differences to the first."""
-    from controleval.report import compare
-    from controleval.runner import comparability_notes
+    """Runs side by side: per-type ASR, AgSR, first-design success, iterations, cost; a bar chart."""
+    from controleval.compare import write_comparison
 
     if len(runs) < 2:
         _fail("give at least two run directories to compare")
     try:
-        text = compare(runs)
-        for note in comparability_notes(runs):
-            typer.echo(f"note: {note}", err=True)
+        result = write_comparison(runs, out)
     except ControlAgentError as exc:
         _fail(str(exc))
         return
-    if out is not None:
-        write_text(out, text)
-    typer.echo(text)
+    for line in result.warnings:
+        typer.echo(f"warning: {line}", err=True)
+    typer.echo(result.text)
+    typer.echo(f"comparison: {result.markdown}\nchart: {result.chart}")
 
 
 if __name__ == "__main__":

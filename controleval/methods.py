@@ -85,7 +85,7 @@ METHODS: dict[str, Method] = {m.name: m for m in (
     Method("few-shot-cot", "oneshot", "one call with two solved tasks and their reasoning", few_shot=True,
            cot=True, protocols=PAPER),
     Method("pidtune", "pidtune", "frequency-domain PID tuner given the phase margin and a crossover", llm=False,
-           protocols=PAPER),
+           protocols=("none",)),  # no prompt: neither protocol applies
 )}
 
 
@@ -129,6 +129,8 @@ class RunConfig:
         method = get_method(self.method)
         if self.protocol is not None:
             check_protocol(self.protocol)
+            if method.protocols == ("none",):
+                raise MethodError(f"method {method.name!r} sends no prompt; drop --protocol")
             if self.protocol not in method.protocols:
                 raise MethodError(f"method {method.name!r} runs only in the {' or '.join(method.protocols)} "
                                   f"protocol, not {self.protocol!r}")
@@ -284,7 +286,8 @@ class Solver:
         """The method's loop switches with this run's budget and sampling settings."""
         c = self.config
         return dataclasses.replace(self.method.switches, max_iter=c.max_iter, compact=c.compact,
-                                   protocol=c.run_protocol, temperature=c.temperature, max_tokens=c.max_tokens,
+                                   protocol=c.run_protocol if c.run_protocol in PROTOCOLS else "paper",
+                                   temperature=c.temperature, max_tokens=c.max_tokens,
                                    seed=trial_seed(c.seed, trial))
 
     def solve(self, task: Task, trial: int, trace: Path | None = None) -> Row:

@@ -29,11 +29,12 @@ def teacher_command(
     seeds: str = typer.Option(..., "--seeds", help="Comma-separated task-generator seeds, e.g. 1000,1001 (never 0, the evaluation set)."),
     out: Path = typer.Option(..., "--out", help="Folder for one run directory per seed."),
     compact: bool = typer.Option(True, "--compact/--full", help="Short design instructions (default) or full ones."),
-    types: Optional[List[str]] = typer.Option(None, "--type", help="Task types (default all)."),
+    types: Optional[str] = typer.Option(None, "--types", help="Comma-separated task types (default all)."),
     limit: Optional[int] = typer.Option(None, "--limit", help="First N tasks of each type."),
     workers: int = typer.Option(1, "--workers"),
     perturb: float = typer.Option(0.4, "--perturb", help="Share of tasks run a second time from a deliberately "
                                   "wrong first bandwidth (not trained on), so traces show recoveries from feedback."),
+    quiet: bool = typer.Option(False, "--quiet", help="No progress bars."),
     protocol: str = typer.Option("assisted", "--protocol", help="paper or assisted: the prompts the traces hold."),
     teacher: Optional[str] = typer.Option(None, "--teacher", help="Rule method that answers: expert or stepwise "
                                           "(default: expert when assisted, stepwise when paper)."),
@@ -47,8 +48,9 @@ def teacher_command(
         _fail(ValueError(f"--seeds must be comma-separated integers, got {seeds!r}"))
         return
     try:
-        for d in run_teacher(seed_list, out, compact=compact, types=types, limit=limit, workers=workers,
-                             perturb=perturb, protocol=protocol, teacher=teacher):
+        chosen = [t.strip() for t in types.split(",") if t.strip()] if types else None
+        for d in run_teacher(seed_list, out, compact=compact, types=chosen, limit=limit, workers=workers,
+                             perturb=perturb, progress=not quiet, protocol=protocol, teacher=teacher):
             typer.echo(str(d))
     except (ControlAgentError, ValueError) as exc:
         _fail(exc)
@@ -80,7 +82,8 @@ def train_command(
     max_steps: Optional[int] = typer.Option(None, "--max-steps", help="Override the recipe's step count."),
     out: Optional[Path] = typer.Option(None, "--out", help="Override the recipe's output folder."),
     dataset: Optional[Path] = typer.Option(None, "--dataset", help="Override the recipe's dataset."),
-    resume: bool = typer.Option(False, "--resume", help="Continue from the latest checkpoint in the output folder."),
+    resume: bool = typer.Option(False, "--resume", help="Continue from the newest saved state in the output folder "
+                                "(checkpoint-N, checkpoint-last of an interrupted run, or final)."),
 ) -> None:
     """Train a LoRA adapter (CPU by default; a CUDA GPU when there is one)."""
     from controlagent.finetune.train import Recipe, train
@@ -94,6 +97,9 @@ def train_command(
         if dataset is not None:
             recipe.dataset = str(dataset.resolve())
         typer.echo(str(train(recipe, resume=resume)))
+    except KeyboardInterrupt:
+        typer.echo("interrupted; continue with the same command and --resume", err=True)
+        raise typer.Exit(130) from None
     except ControlAgentError as exc:
         _fail(exc)
 
