@@ -82,3 +82,19 @@ def test_design_rejects_bad_specs_before_any_model_runs(args, message, tmp_path)
     res = runner.invoke(app, ["design", *args, "--out", str(tmp_path / "x")])
     assert res.exit_code == 2 and message in res.output
     assert "loading model" not in res.output and not (tmp_path / "x").exists()
+
+
+@pytest.mark.llm
+def test_design_in_the_paper_protocol_runs_the_shipped_specialist(tmp_path):
+    out = tmp_path / "paper"
+    res = runner.invoke(app, ["design", *DEMO, "--protocol", "paper", "--out", str(out), "--json"])
+    assert res.exit_code in (0, 1), res.output
+    payload = json.loads(res.stdout[res.stdout.index("{"):])
+    assert payload["protocol"] == "paper" and payload["adapter"] == "controlagent-paper-smollm2-135m"
+    records = check_outputs_agree(out, payload)
+    assert records[0]["protocol"] == "paper"
+    first = next(r for r in records if r["kind"] == "iteration")
+    prompt = first["messages"][1]["content"]
+    assert "Poles: -0.39" in prompt and "Python options" not in prompt
+    assert first["raw_answer"].startswith('{"design": "start: 12/')  # the specialist shows its arithmetic
+    assert payload["success"], payload["reason"]
