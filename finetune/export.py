@@ -176,6 +176,7 @@ def record_scores(adapter: str, runs: dict[str, Path], command: list[str], label
                         "asr": {t: s.asr for t, s in metrics.by_type(run.rows).items()},
                         "mean_iterations": {t: s.mean_iterations for t, s in metrics.by_type(run.rows).items()},
                         "rows": len(run.rows), "options": run.manifest["options"]}
-    record.setdefault("controleval", {})[label] = portable({"command": " ".join([Path(command[0]).name, *command[1:]] if command else []), "runs": scores})
+    shown = [Path(command[0]).name, *command[1:]] if command else []  # the script's name, never its path
+    record.setdefault("controleval", {})[label] = portable({"command": " ".join(shown), "runs": scores})
     path.write_text(json.dumps(record, indent=2) + "\n", "utf-8")
     return path
