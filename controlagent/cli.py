@@ -162,6 +162,7 @@ def design(
     as_json: bool = typer.Option(False, "--json", help="Print one JSON object at the end (progress goes to stderr)."),
 ) -> None:
     """Design a controller with an LLM agent (or the expert engineer), verified by Python."""
+    from controlagent.agents.loop import check_protocol
     from controlagent.api import design as run_design
     from controlagent.api import requirements
     from controlagent.llm.base import check_sampling
@@ -171,6 +172,7 @@ def design(
     say = (lambda m: typer.echo(m, err=True)) if as_json else typer.echo
     try:
         check_sampling(temperature=temperature, seed=seed)
+        check_protocol(protocol or "assisted")
         parse_plant(plant), requirements(pm, ts, sse, gm, overshoot)  # bad input is refused before --out is made
         prepare_dir(out, "--out directory")
         d = run_design(plant, pm=pm, ts=ts, sse=sse, gm=gm, overshoot=overshoot, backend=backend, model=model,

@@ -140,12 +140,17 @@ def llama_server(llm_dirs: Path, tmp_path_factory: pytest.TempPathFactory) -> It
         _wait_ready(process, base_url, secret, log, deadline=time.monotonic() + 90)
         yield LlamaServer(base_url, secret, log)
     finally:
-        process.terminate()
-        try:
-            process.wait(timeout=10)
-        except subprocess.TimeoutExpired:
-            process.kill()
-            process.wait(timeout=10)
+        stop(process)
+
+
+def stop(process: subprocess.Popen) -> None:
+    """Terminate a server process, killing it when it does not exit within 10 s."""
+    process.terminate()
+    try:
+        process.wait(timeout=10)
+    except subprocess.TimeoutExpired:
+        process.kill()
+        process.wait(timeout=10)
 
 
 def _wait_ready(process: subprocess.Popen[bytes], base_url: str, secret: str, log: Path, deadline: float) -> None:

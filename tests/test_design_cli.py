@@ -32,12 +32,17 @@ def check_outputs_agree(out, payload):
     return records
 
 
+def run_design_json(out, *extra):
+    """``controlagent design`` on the demo plant with ``--json``: its exit code checked, its payload."""
+    res = runner.invoke(app, ["design", *DEMO, *extra, "--out", str(out), "--json"])
+    assert res.exit_code in (0, 1), res.output
+    return json.loads(res.stdout[res.stdout.index("{"):])
+
+
 @pytest.mark.llm
 def test_design_with_the_real_embedded_model(tmp_path):
     out = tmp_path / "run"
-    res = runner.invoke(app, ["design", *DEMO, "--max-iter", "2", "--out", str(out), "--json"])
-    assert res.exit_code in (0, 1), res.output
-    payload = json.loads(res.stdout[res.stdout.index("{"):])
+    payload = run_design_json(out, "--max-iter", "2")
     assert payload["agent"] == 1 and payload["iterations"] <= 2
     assert set(payload) >= {"success", "agent", "iterations", "parameters", "controller", "metrics", "trace"}
     records = check_outputs_agree(out, payload)
@@ -87,9 +92,7 @@ def test_design_rejects_bad_specs_before_any_model_runs(args, message, tmp_path)
 @pytest.mark.llm
 def test_design_in_the_paper_protocol_runs_the_shipped_specialist(tmp_path):
     out = tmp_path / "paper"
-    res = runner.invoke(app, ["design", *DEMO, "--protocol", "paper", "--out", str(out), "--json"])
-    assert res.exit_code in (0, 1), res.output
-    payload = json.loads(res.stdout[res.stdout.index("{"):])
+    payload = run_design_json(out, "--protocol", "paper")
     assert payload["protocol"] == "paper" and payload["adapter"] == "controlagent-paper-smollm2-135m"
     records = check_outputs_agree(out, payload)
     assert records[0]["protocol"] == "paper"

@@ -14,7 +14,7 @@ from pathlib import Path
 
 import pytest
 from llm_fixtures import (DESIGN_MESSAGES, SMOLLM2, free_port, isolated_home, needs_llama_cpp, smollm2_file,
-                          write_lora)
+                          stop, write_lora)
 
 from controlagent.models import ModelError, add_model, resolve_model
 
@@ -100,9 +100,4 @@ def test_an_adapter_by_registry_name_is_served_over_http(isolated_home: Path) ->
         assert answer["choices"][0]["message"]["content"] and answer["usage"]["completion_tokens"] > 0
         assert process.poll() is None  # still serving after the request
     finally:
-        process.terminate()
-        try:
-            process.wait(timeout=10)
-        except subprocess.TimeoutExpired:
-            process.kill()
-            process.wait(timeout=10)
+        stop(process)

@@ -333,8 +333,8 @@ class OpenAIHttpBackend(ChatBackend):
         return text.replace(key, MASK) if len(key) >= 4 else text
 
 
-class _DeadlineSocket(socket.socket):
-    """A socket whose every wait is bounded by what is left of one shared deadline."""
+class _Deadline:
+    """Bounds every wait of a socket by what is left of one shared deadline (a mixin)."""
 
     deadline = math.inf
 
@@ -342,38 +342,27 @@ class _DeadlineSocket(socket.socket):
         left = self.deadline - time.monotonic()
         if left <= 0:
             raise TimeoutError("deadline passed")
-        self.settimeout(left)
+        self.settimeout(left)  # type: ignore[attr-defined]
 
     def recv_into(self, *args: Any, **kwargs: Any) -> int:
         self._arm()
-        return super().recv_into(*args, **kwargs)
+        return super().recv_into(*args, **kwargs)  # type: ignore[misc]
 
     def recv(self, *args: Any, **kwargs: Any) -> bytes:
         self._arm()
-        return super().recv(*args, **kwargs)
+        return super().recv(*args, **kwargs)  # type: ignore[misc]
 
     def sendall(self, *args: Any, **kwargs: Any) -> None:
         self._arm()
-        super().sendall(*args, **kwargs)
+        super().sendall(*args, **kwargs)  # type: ignore[misc]
 
 
-class _DeadlineSSLSocket(ssl.SSLSocket):
+class _DeadlineSocket(_Deadline, socket.socket):
+    """A socket whose every wait is bounded by what is left of one shared deadline."""
+
+
+class _DeadlineSSLSocket(_Deadline, ssl.SSLSocket):
     """The TLS counterpart of :class:`_DeadlineSocket`."""
-
-    deadline = math.inf
-    _arm = _DeadlineSocket._arm
-
-    def recv_into(self, *args: Any, **kwargs: Any) -> int:
-        self._arm()
-        return super().recv_into(*args, **kwargs)
-
-    def recv(self, *args: Any, **kwargs: Any) -> bytes:
-        self._arm()
-        return super().recv(*args, **kwargs)
-
-    def sendall(self, *args: Any, **kwargs: Any) -> None:
-        self._arm()
-        super().sendall(*args, **kwargs)
 
 
 class _DeadlineConnection(http.client.HTTPConnection):
