@@ -140,43 +140,28 @@ def poles_line(plant: Plant) -> str:
     """The plant's poles, two significant digits, conjugate pairs once: ``-1±4.9j, -2``."""
     out = []
     for p in sorted(plant.poles, key=lambda z: (z.real, -abs(z.imag))):
-        if p.imag < -1e-12 * max(abs(p), 1.0):
+        tol = 1e-12 * max(abs(p), 1.0)  # round-off of np.roots: a part this small is zero
+        if p.imag < -tol:
             continue
-        re = number(round_to(float(p.real), 2)) if abs(p.real) > 1e-12 * max(abs(p), 1.0) else "0"
-        out.append(f"{re}±{number(round_to(float(p.imag), 2))}j" if p.imag > 1e-12 * max(abs(p), 1.0) else re)
+        re = number(round_to(float(p.real), 2)) if abs(p.real) > tol else "0"
+        out.append(f"{re}±{number(round_to(float(p.imag), 2))}j" if p.imag > tol else re)
     return ", ".join(out) or "none"
-
-
-def _paper_compact(spec: AgentSpec, plant: Plant, req: Requirements, memory: DesignMemory,
-                   options: LoopOptions) -> list[dict[str, str]]:
-    """The short paper-protocol chat the local specialist reads (docs/protocols.md)."""
-    lines = memory.render(paper=(req, plant.is_stable))
-    mem = templates.load("compact/memory_header.txt") + "\n" + "\n".join(lines) if lines else \
-        templates.load("compact/memory_empty.txt")
-    fb = ""
-    last = memory.attempts[-1] if memory.attempts else None
-    if options.feedback and last is not None and not last.success:
-        sentences = last.error or "" if last.performance is None else last.assessment.brief()
-        fb = templates.load("compact/feedback_header.txt") + " " + sentences + "\n"
-    system = templates.load(f"compact/{spec.instruction}") if options.instruction else \
-        "You are a control engineer tuning a feedback controller."
-    fmt = templates.render("paper/response_format.txt", names=", ".join(f"<{n}>" for n in spec.knob_names))
-    user = templates.render("paper/design_user.txt", plant=str(plant), poles=poles_line(plant),
-                            requirements=req.brief(), memory=mem, feedback=fb, format=fmt)
-    return [{"role": "system", "content": system}, {"role": "user", "content": user}]
 
 
 def build_messages(spec: AgentSpec, plant: Plant, req: Requirements, memory: DesignMemory,
                    options: LoopOptions, table: tuple[list[Candidate], int] | None = None) -> list[dict[str, str]]:
-    """The exact chat an agent sends at this iteration (``table``: :func:`current_table`, when already built)."""
-    if options.protocol == "paper" and options.compact and options.python_agent:
-        return _paper_compact(spec, plant, req, memory, options)
+    """The exact chat an agent sends at this iteration (``table``: :func:`current_table`, when already built).
+
+    The compact paper-protocol chat (the paper specialist's, docs/protocols.md) adds the
+    plant's poles and gives every memory line its verdicts, from ``prompts/paper/``.
+    """
+    paper = options.protocol == "paper" and options.compact and options.python_agent
     if options.instruction:
         system = templates.load(("compact/" if options.compact else "") + spec.instruction)
     else:
         system = "You are a control engineer tuning a feedback controller."
     c = "compact/" if options.compact else ""
-    lines = memory.render(options.compact)
+    lines = memory.render(options.compact, paper=(req, plant.is_stable) if paper else None)
     mem = templates.load(c + "memory_header.txt") + "\n" + "\n".join(lines) if lines else templates.load(c + "memory_empty.txt")
     fb = ""
     last = memory.attempts[-1] if memory.attempts else None
@@ -187,13 +172,15 @@ def build_messages(spec: AgentSpec, plant: Plant, req: Requirements, memory: Des
             sentences = last.assessment.brief() if options.compact else last.assessment.feedback()
         fb = templates.load(c + "feedback_header.txt") + (" " if options.compact else "\n") + sentences + "\n"
     if options.python_agent:
-        fmt = templates.render(c + "response_format.txt", names=", ".join(f"<{n}>" for n in spec.knob_names))
+        fmt = templates.render(("paper/" if paper else c) + "response_format.txt",
+                               names=", ".join(f"<{n}>" for n in spec.knob_names))
     else:
         fmt = templates.load("response_format_coefficients.txt")
     if table is None:
         table = current_table(spec, plant, req, memory, options)
     rows = render_table(table[0], spec.knob_names, options.compact) + "\n" if table is not None else ""
-    user = templates.render(c + "design_user.txt", plant=str(plant),
+    facts = {"poles": poles_line(plant)} if paper else {}
+    user = templates.render(("paper/" if paper else c) + "design_user.txt", plant=str(plant), **facts,
                             requirements=req.brief() if options.compact else req.describe(), memory=mem,
                             feedback=fb, table=rows, format=fmt)
     return [{"role": "system", "content": system}, {"role": "user", "content": user}]
