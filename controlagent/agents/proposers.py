@@ -11,6 +11,7 @@ here are built as chat proposers that take every option.
 from __future__ import annotations
 
 import hashlib
+import importlib
 import json
 import math
 import random
@@ -44,21 +45,18 @@ class ChatProposer:
         self.chat_backend.close()
 
 
-def _rule(name: str) -> Callable[..., Any]:
-    """The rule function behind a rule proposer (imported late: the expert is heavy)."""
-    if name == "expert":
-        from controlagent.agents.expert import propose
-        return propose
-    from controlagent.agents import rules
-    return {"stepwise": rules.stepwise, "hand-rule": rules.hand_rule}[name]
-
-
-#: Rule proposers by name: what they are, for ``--method`` help and errors.
-RULES: dict[str, str] = {
-    "expert": "the expert engineer: Bode phase sizing and a settling-time search",
-    "stepwise": "the paper-protocol teacher: doubling, halving and bracketing with its arithmetic shown",
-    "hand-rule": "the crude floor: 4/Ts, fixed shape, ratio rescaling, one significant digit",
+#: Rule proposers by name: the module and function that answer (imported late: the expert is heavy).
+RULES: dict[str, tuple[str, str]] = {
+    "expert": ("controlagent.agents.expert", "propose"),
+    "stepwise": ("controlagent.agents.rules", "stepwise"),
+    "hand-rule": ("controlagent.agents.rules", "hand_rule"),
 }
+
+
+def _rule(name: str) -> Callable[..., Any]:
+    """The function behind the rule proposer ``name`` (one of :data:`RULES`)."""
+    module, function = RULES[name]
+    return getattr(importlib.import_module(module), function)
 
 
 class RuleProposer:
@@ -90,10 +88,6 @@ class RuleProposer:
         key = json.dumps([self.seed, context.plant.to_dict(), context.requirements.to_dict()], sort_keys=True)
         return random.Random(int(hashlib.sha256(key.encode()).hexdigest()[:16], 16))
 
-    def perturbs(self, context: DesignContext) -> bool:
-        """Whether this task's first answer is the deliberately wrong one."""
-        return bool(self.perturb) and self._rng(context).random() < self.perturb
-
     def propose(self, messages: list[dict[str, str]], schema: dict[str, Any], context: DesignContext,
                 options: LoopOptions) -> Answer:
         from controlagent.agents.table import design_table, label
@@ -108,12 +102,12 @@ class RuleProposer:
         else:
             p = _rule(self.rule)(spec.number, context.plant, context.requirements, context.attempts)
             design, parameter = p.design, p.parameter
-        if not context.attempts and self.perturbs(context):
+        if self.perturb and not context.attempts:
             rng = self._rng(context)
-            rng.random()
-            factor = math.exp(rng.choice((-1, 1)) * rng.uniform(0.7, 2.5))
-            parameter = [min(parameter[0] * factor, 1e4), *parameter[1:]]
-            design, teach = "A deliberately off-target bandwidth, to learn from the feedback.", False
+            if rng.random() < self.perturb:
+                factor = math.exp(rng.choice((-1, 1)) * rng.uniform(0.7, 2.5))
+                parameter = [min(parameter[0] * factor, 1e4), *parameter[1:]]
+                design, teach = "A deliberately off-target bandwidth, to learn from the feedback.", False
         parsed = {"design": design, "parameter": [float(f"{v:.6g}") for v in parameter]}
         return Answer(json.dumps(parsed), parsed, None, 0, 0, time.perf_counter() - start, teach=teach)
 
