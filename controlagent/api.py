@@ -15,9 +15,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from controlagent.agents.loop import DesignResult, LoopOptions
+from controlagent.agents.loop import DesignResult, LoopOptions, check_protocol
 from controlagent.agents.router import Route
-from controlagent.agents.loop import PROTOCOLS
 from controlagent.analysis import Performance
 from controlagent.errors import RequirementsError
 from controlagent.loopshape import Controller, as_controller
@@ -255,16 +254,19 @@ def design(
     from controlagent.agents.proposers import make_proposer, proposer_kind
     from controlagent.agents.router import route as route_plant
     from controlagent.agents.specs import AGENTS
+    from controlagent.llm.base import check_sampling
     from controlagent.memory import describe_attempt
+    from controlagent.outputs import prepare_dir
     from controlagent.plant import AGENT_CLASSES
     from controlagent.trace import TraceWriter
 
     g = as_plant(plant, delay=delay)
     req = requirements(pm, ts, sse, gm, overshoot)
-    if protocol not in PROTOCOLS:
-        raise ValueError(f"protocol must be one of {', '.join(map(repr, PROTOCOLS))}, got {protocol!r}")
+    check_protocol(protocol)
     if max_iter is not None and (isinstance(max_iter, bool) or not isinstance(max_iter, int) or max_iter < 1):
         raise ValueError(f"max_iter must be a positive integer, got {max_iter!r}")
+    check_sampling(temperature=temperature, seed=seed)
+    out_dir = prepare_dir(out, "--out directory") if out is not None else None  # refused before a model loads
     say: Callable[[str], Any] = progress or (lambda line: None)
     kind = proposer_kind(backend)
     if "adapter" in kind.options:
@@ -273,7 +275,6 @@ def design(
         adapter = protocol_adapter(kind.name, model, adapter, protocol)
     proposer = make_proposer(kind.name, on_load=say, model=model, adapter=adapter, base_url=base_url,
                              api_key_env=api_key_env)
-    out_dir = Path(out) if out is not None else None
     trace_path = out_dir / "trace.jsonl" if out_dir is not None else None
     try:
         rt = route_plant(g, req, proposer.chat_backend, trust_llm=trust_router, seed=seed)
@@ -293,7 +294,6 @@ def design(
         if trace_path is None:
             result = run_design(g, req, proposer, spec, options, on_iteration=on_iteration)
         else:
-            out_dir.mkdir(parents=True, exist_ok=True)
             trace_path.unlink(missing_ok=True)
             with TraceWriter(trace_path) as tw:
                 tw.write("route", task=None, plant=g.to_dict(), requirements=req.to_dict(),

@@ -162,19 +162,11 @@ def design(
     as_json: bool = typer.Option(False, "--json", help="Print one JSON object at the end (progress goes to stderr)."),
 ) -> None:
     """Design a controller with an LLM agent (or the expert engineer), verified by Python."""
-    from controlagent.agents.loop import check_protocol
     from controlagent.api import design as run_design
-    from controlagent.api import requirements
-    from controlagent.llm.base import check_sampling
-    from controlagent.plant import parse_plant
     from controlagent.report import metrics_table
 
     say = (lambda m: typer.echo(m, err=True)) if as_json else typer.echo
     try:
-        check_sampling(temperature=temperature, seed=seed)
-        check_protocol(protocol or "assisted")
-        parse_plant(plant), requirements(pm, ts, sse, gm, overshoot)  # bad input is refused before --out is made
-        prepare_dir(out, "--out directory")
         d = run_design(plant, pm=pm, ts=ts, sse=sse, gm=gm, overshoot=overshoot, backend=backend, model=model,
                        adapter=adapter, base_url=base_url, api_key_env=api_key_env, max_iter=max_iter, seed=seed,
                        temperature=temperature, compact=compact, protocol=protocol or "assisted",

@@ -35,7 +35,7 @@ PROTOCOLS: tuple[str, ...] = ("paper", "assisted")
 def check_protocol(name: str) -> str:
     """``name`` when it is a protocol, else a :class:`ControlAgentError` naming both."""
     if name not in PROTOCOLS:
-        raise ControlAgentError(f"unknown protocol {name!r}; choose one of {', '.join(PROTOCOLS)}")
+        raise ControlAgentError(f"unknown protocol {name!r}: protocol must be one of {', '.join(map(repr, PROTOCOLS))}")
     return name
 
 
