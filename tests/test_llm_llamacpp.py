@@ -60,6 +60,24 @@ MESSAGES = [
 ]
 
 
+@pytest.mark.llm
+@pytest.mark.parametrize("setting, shown", [("", False), ("1", True)])
+def test_llama_cpp_warnings_stay_off_the_terminal_unless_asked(setting: str, shown: bool) -> None:
+    """A vocabulary-only load makes llama.cpp warn (no training context); only errors pass by default."""
+    import os
+    import subprocess
+    import sys
+
+    needs_llama_cpp()
+    code = "from controlagent.finetune.prompt import PromptRenderer; PromptRenderer('smollm2-135m-instruct').close()"
+    env = {**os.environ, "CONTROLAGENT_LLAMA_LOG": setting}
+    done = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, timeout=120)
+    assert done.returncode == 0, done.stderr
+    assert ("llama_context" in done.stderr or "llama_model_load" in done.stderr) is shown, done.stderr[-2000:]
+    if not shown:
+        assert done.stderr == ""
+
+
 @pytest.mark.parametrize("source", [DROPS_SYSTEM, RAISES_ON_SYSTEM])
 def test_system_text_is_folded_into_first_user_turn(source: str) -> None:
     prompt = template(source).render(MESSAGES)

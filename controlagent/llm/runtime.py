@@ -14,19 +14,29 @@ llama.cpp (the in-process backend and ``python -m controlagent.llm.serve``):
 * AMX kernels: llama.cpp's AMX matrix code crashes with SIGSEGV on the first
   multi-token batch on virtual machines that report AMX but do not let processes use
   it (the machines this project is tested on), see :func:`extra_buffers_enabled`.
+
+It also filters llama.cpp's log: llama-cpp-python 0.3.x maps ggml's log levels with an
+older numbering, so every warning (a LoRA tensor falling back to another buffer, a
+vocabulary-only context) reached the user's terminal as an error. Only errors pass now;
+``CONTROLAGENT_LLAMA_LOG=1`` shows everything.
 """
 
 from __future__ import annotations
 
 import contextlib
+import ctypes
 import os
+import sys
 import threading
 from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
 EXTRA_BUFFERS_ENV = "CONTROLAGENT_LLAMA_EXTRA_BUFFERS"
+LOG_ENV = "CONTROLAGENT_LLAMA_LOG"
 SPIN_COUNT = "1000"
+LOG_ERROR, LOG_CONT = 4, 5  # ggml_log_level: NONE 0, DEBUG 1, INFO 2, WARN 3, ERROR 4, CONT 5
+_log_callback: Any = None  # kept alive: llama.cpp holds only the C pointer
 
 
 def import_llama_cpp() -> Any:
@@ -39,7 +49,27 @@ def import_llama_cpp() -> Any:
         os.environ.setdefault("GOMP_SPINCOUNT", SPIN_COUNT)
     import llama_cpp
 
+    _filter_log(llama_cpp)
     return llama_cpp
+
+
+def _filter_log(llama_cpp: Any) -> None:
+    """Route llama.cpp's log to stderr, errors only (all of it with ``CONTROLAGENT_LLAMA_LOG=1``)."""
+    global _log_callback
+    if _log_callback is not None:
+        return
+    last = [0]
+
+    @llama_cpp.llama_log_callback
+    def callback(level: int, text: bytes, user_data: Any) -> None:
+        if level != LOG_CONT:  # a continuation line belongs to the message before it
+            last[0] = level
+        if last[0] == LOG_ERROR or os.environ.get(LOG_ENV) == "1":
+            sys.stderr.write(text.decode("utf-8", errors="replace"))
+            sys.stderr.flush()
+
+    llama_cpp.llama_log_set(callback, ctypes.c_void_p(0))
+    _log_callback = callback
 
 
 def physical_cores() -> int:
