@@ -169,3 +169,15 @@ def test_third_party_noise_is_silenced_inside_train_only() -> None:
                       UserWarning)
     assert [str(w.message)[:20] for w in seen] == ["something else", "Could not find a con"]
     assert (hf_logging.get_verbosity(), hf_logging.is_progress_bar_enabled(), list(warnings.filters)) == before
+
+
+@pytest.mark.parametrize("path", sorted((Path(__file__).parent.parent / "finetune" / "recipes").glob("*.toml")),
+                         ids=lambda p: p.stem)
+def test_shipped_recipes_load_and_train_a_registered_base_on_runs_data(path: Path) -> None:
+    from controlagent.models import load_registry
+
+    recipe = T.Recipe.load(path)
+    assert load_registry().get(recipe.base).kind == "model"
+    runs = (path.parent.parent.parent / "runs").resolve()
+    assert Path(recipe.dataset).parent == runs and Path(recipe.out).parent == runs  # never inside the package
+    assert recipe.val_limit >= 0 and (recipe.max_steps > 0 or recipe.epochs > 0)
