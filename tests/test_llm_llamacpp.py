@@ -69,7 +69,7 @@ def test_llama_cpp_warnings_stay_off_the_terminal_unless_asked(setting: str, sho
     import sys
 
     needs_llama_cpp()
-    code = "from controlagent.finetune.prompt import PromptRenderer; PromptRenderer('smollm2-135m-instruct').close()"
+    code = f"from controlagent.finetune.prompt import PromptRenderer; PromptRenderer({SMOLLM2!r}).close()"
     env = {**os.environ, "CONTROLAGENT_LLAMA_LOG": setting}
     done = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, timeout=120)
     assert done.returncode == 0, done.stderr
