@@ -15,16 +15,17 @@ from pathlib import Path
 from typing import Any, Callable, Sequence
 
 from controleval import metrics
-from controleval.metrics import OVERALL, Stats
+from controleval.metrics import HEADINGS, OVERALL, Stats
 from controleval.report import (COLUMNS, NO_LLM, PAPER, RunData, _cell, load_run, reference_note,
                                 reference_rows)
 from controleval.runner import RunError
-from controleval.tasks import TASK_TYPES
+from controleval.tasks import ALL_TYPES, TASK_TYPES
 
 #: Short names of the task types for table rows and chart ticks (unambiguous, unlike the paper's).
 SHORT: dict[str, str] = dict(zip(TASK_TYPES, (
     "1st stb fast", "1st stb mod", "1st stb slow", "2nd stb fast", "2nd stb mod", "2nd stb slow",
-    "1st ustb", "2nd ustb", "1st delay", "higher"))) | {OVERALL: "overall"}
+    "1st ustb", "2nd ustb", "1st delay", "higher"))) | {
+    t: h for t, h in HEADINGS.items() if t not in TASK_TYPES} | {OVERALL: "overall"}
 
 
 @dataclass
@@ -53,7 +54,7 @@ def _per_type_counts(run: RunData) -> dict[str, int]:
     counts: dict[str, set[int]] = {}
     for r in run.rows:
         counts.setdefault(r.type, set()).add(r.id)
-    return {t: len(counts[t]) for t in TASK_TYPES if t in counts}
+    return {t: len(counts[t]) for t in ALL_TYPES if t in counts}
 
 
 def differences(runs: Sequence[RunData]) -> list[str]:
@@ -70,7 +71,7 @@ def differences(runs: Sequence[RunData]) -> list[str]:
     differ("task sets", [(t.get("source"), t.get("sha256")) for t in tasks],
            lambda v: f"{v[0]} ({(v[1] or '?')[:12]})", "per-type scores are over different tasks")
     counts = [_per_type_counts(r) for r in runs]
-    union = [t for t in TASK_TYPES if any(t in c for c in counts)]
+    union = [t for t in ALL_TYPES if any(t in c for c in counts)]
 
     def types_of(present: tuple[str, ...]) -> str:
         missing = [SHORT[t] for t in union if t not in present]
@@ -81,7 +82,7 @@ def differences(runs: Sequence[RunData]) -> list[str]:
         return f"{len(present)} type(s) (without {', '.join(missing)})"
 
     differ("task types", [tuple(c) for c in counts], types_of, "overall pools different types")
-    common = [t for t in TASK_TYPES if all(t in c for c in counts)]
+    common = [t for t in ALL_TYPES if all(t in c for c in counts)]
     per_type = [tuple(c[t] for t in common) for c in counts]
     limits = [_limit(r) for r in runs]
     if len({repr(v) for v in per_type}) > 1 or len(set(limits)) > 1:
@@ -130,7 +131,7 @@ def _type_table(names: Sequence[str], tables: Sequence[dict[str, Stats]], pick: 
     head = ["type", *names, *(f"paper: {n}" for n in refs),
             *(f"Δ {n.rsplit(' [', 1)[0]}" for n in names[1:] if diffs)]
     lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
-    for t in COLUMNS:
+    for t in [*ALL_TYPES, OVERALL]:
         vals = [pick(tab[t]) if t in tab else None for tab in tables]
         if all(tab.get(t) is None for tab in tables):
             continue
@@ -197,7 +198,7 @@ def plot_asr(runs: Sequence[RunData], path: Path) -> Path:
     import matplotlib.pyplot as plt
 
     tables = [metrics.by_type(r.rows) for r in runs]
-    groups = [t for t in COLUMNS if any(t in tab for tab in tables)]
+    groups = [t for t in [*ALL_TYPES, OVERALL] if any(t in tab for tab in tables)]
     width = 0.8 / len(runs)
     fig, ax = plt.subplots(figsize=(max(6.0, 1.0 + 0.35 * len(groups) * len(runs) + 0.4 * len(groups)), 4.8),
                            constrained_layout=True)

@@ -25,13 +25,15 @@ from typing import Any, Iterable, Sequence
 from controlagent.requirements import Requirements, normalised_errors
 from controlagent.trace import read_trace
 from controleval.methods import TASK_RECORD, Row
-from controleval.tasks import TASK_TYPES
+from controleval.tasks import ALL_TYPES, ENGINEERING_TYPES, TASK_TYPES
 
 OVERALL = "overall"
 
 #: Column headings of the paper's tables, in :data:`TASK_TYPES` order.
 HEADINGS: dict[str, str] = dict(zip(TASK_TYPES, (
-    "1st stb fast", "mod", "slow", "2nd stb fast", "mod", "slow", "1st ustb", "2nd ustb", "delay", "higher")))
+    "1st stb fast", "mod", "slow", "2nd stb fast", "mod", "slow", "1st ustb", "2nd ustb", "delay", "higher"))) | dict(
+    zip(ENGINEERING_TYPES, ("integrator", "double int", "int + lags", "unstable", "RHP zero", "resonance",
+                            "delay + lag", "delay + 2 lags", "time scale")))
 
 #: The paper's ASR (%) per type, in :data:`TASK_TYPES` order.
 PAPER_ASR: dict[str, tuple[float, ...]] = {
@@ -102,7 +104,7 @@ def by_type(rows: Iterable[Row], field: str = "success") -> dict[str, Stats]:
     groups: dict[str, list[Row]] = defaultdict(list)
     for r in rows:
         groups[r.type].append(r)
-    out = {t: stats(groups[t], field) for t in TASK_TYPES if t in groups}
+    out = {t: stats(groups[t], field) for t in ALL_TYPES if t in groups}
     out[OVERALL] = stats(rows, field)
     return out
 
@@ -120,7 +122,7 @@ def budget_curves(rows: Iterable[Row], max_k: int | None = None) -> dict[str, li
     groups: dict[str, list[Row]] = defaultdict(list)
     for r in rows:
         groups[r.type].append(r)
-    order = [t for t in TASK_TYPES if t in groups] + [OVERALL]
+    order = [t for t in ALL_TYPES if t in groups] + [OVERALL]
     groups[OVERALL] = rows
 
     def asr_within(group: list[Row], k: int) -> float:
@@ -179,7 +181,7 @@ def error_curves(run_dir: str | Path) -> dict[str, dict[str, list[float | None]]
         if got is not None and got[1]:
             per_type[got[0]].append(got[1])
     out: dict[str, dict[str, list[float | None]]] = {}
-    for t in [t for t in TASK_TYPES if t in per_type]:
+    for t in [t for t in ALL_TYPES if t in per_type]:
         curves = per_type[t]
         n = max(len(c) for c in curves)
         padded = [c + [c[-1]] * (n - len(c)) for c in curves]

@@ -24,9 +24,18 @@ from controleval import metrics
 from controleval.methods import Row
 from controleval.metrics import HEADINGS, OVERALL, Stats
 from controleval.runner import read_manifest, read_results
-from controleval.tasks import TASK_TYPES
+from controleval.tasks import ALL_TYPES, TASK_TYPES
 
 COLUMNS = list(TASK_TYPES) + [OVERALL]
+
+
+def columns(runs: Sequence[RunData]) -> list[str]:
+    """The table columns: the paper's ten types and overall, or, when a run holds other
+    types (the engineering suite's families), the types present and overall."""
+    present = {r.type for run in runs for r in run.rows}
+    if present <= set(TASK_TYPES):
+        return COLUMNS
+    return [t for t in ALL_TYPES if t in present] + [OVERALL]
 PAPER, ASSISTED, NO_LLM = "paper", "assisted", "none"
 
 
@@ -121,19 +130,19 @@ def _cell(v: float | None, digits: int = 1) -> str:
     return "-" if v is None else f"{v:.{digits}f}"
 
 
-def _table(first: str, rows: Sequence[tuple[str, Sequence[str]]]) -> str:
-    head = [first] + [HEADINGS.get(c, c) for c in COLUMNS]
+def _table(first: str, rows: Sequence[tuple[str, Sequence[str]]], cols: Sequence[str] = COLUMNS) -> str:
+    head = [first] + [HEADINGS.get(c, c) for c in cols]
     lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     lines += ["| " + " | ".join([name, *cells]) + " |" for name, cells in rows]
     return "\n".join(lines)
 
 
 def _ours(runs: Sequence[RunData], pick: Callable[[Stats], float | None], field: str = "success",
-          digits: int = 1) -> list[tuple[str, list[str]]]:
+          digits: int = 1, cols: Sequence[str] = COLUMNS) -> list[tuple[str, list[str]]]:
     out = []
     for run in runs:
         table = metrics.by_type(run.rows, field)
-        out.append((run.tagged, [_cell(pick(table[c]) if c in table else None, digits) for c in COLUMNS]))
+        out.append((run.tagged, [_cell(pick(table[c]) if c in table else None, digits) for c in cols]))
     return out
 
 
@@ -212,30 +221,37 @@ def render(runs: Sequence[RunData], plots: dict[str, list[tuple[str, Path]]] | N
         info.append(f"| {r.path.name} | {m.get('method')} | {r.protocol} | {m.get('backend')} | {m.get('model')} | "
                     f"{m.get('adapter') or '-'} | {trials} | {len(r.rows)} | {m.get('tasks', {}).get('source')} |")
     parts.append("\n".join(info))
-    shown = reference_rows(runs)
-    note = reference_note(runs, shown, list(metrics.PAPER_ASR))
+    cols = columns(runs)
+    shown = reference_rows(runs) if cols == COLUMNS else []
+    note = reference_note(runs, shown, list(metrics.PAPER_ASR)) if cols == COLUMNS else (
+        "These runs hold task types outside ControlEval's ten (the engineering suite's families), so the "
+        "paper's rows, which have no such columns, are left out.")
     if note:
         parts.append(note)
 
     def paper(rows: dict[str, tuple[float | None, ...]], digits: int = 1) -> list[tuple[str, list[str]]]:
         return _paper(rows, digits, shown)
 
+    def table(rows: Sequence[tuple[str, Sequence[str]]]) -> str:
+        return _table("method", rows, cols)
+
+    def ours(pick: Callable[[Stats], float | None], field: str = "success", digits: int = 1) -> list[tuple[str, list[str]]]:
+        return _ours(runs, pick, field, digits, cols)
+
     parts.append("## Average success rate (ASR, %)\n\nMean over trials of the share of tasks solved. Rows marked "
                  "*paper* are the published GPT-4o numbers (5 trials, 50 tasks per type), for reference.\n\n"
-                 + _table("method", _ours(runs, lambda s: s.asr) + paper(metrics.PAPER_ASR)))
+                 + table(ours(lambda s: s.asr) + paper(metrics.PAPER_ASR)))
     parts.append("## Solved in at least one trial (AgSR, %)\n\n"
-                 + _table("method", _ours(runs, lambda s: s.agsr) + paper(metrics.PAPER_AGSR)))
-    parts.append("## Solved by the first design (%)\n\n"
-                 + _table("method", _ours(runs, lambda s: s.first_design)))
+                 + table(ours(lambda s: s.agsr) + paper(metrics.PAPER_AGSR)))
+    parts.append("## Solved by the first design (%)\n\n" + table(ours(lambda s: s.first_design)))
     parts.append("## Mean iterations of successful runs\n\n"
-                 + _table("method", _ours(runs, lambda s: s.mean_iterations, digits=2)
-                          + paper(metrics.PAPER_ITERATIONS, digits=2)))
+                 + table(ours(lambda s: s.mean_iterations, digits=2) + paper(metrics.PAPER_ITERATIONS, digits=2)))
     parts.append("## Cost per task\n\nTokens (prompt + completion) and wall seconds per row.\n\n"
-                 + _table("method", [(f"{n} tokens", c) for n, c in _ours(runs, lambda s: s.tokens_per_task, digits=0)]
-                          + [(f"{n} seconds", c) for n, c in _ours(runs, lambda s: s.seconds_per_task, digits=3)]))
+                 + table([(f"{n} tokens", c) for n, c in ours(lambda s: s.tokens_per_task, digits=0)]
+                         + [(f"{n} seconds", c) for n, c in ours(lambda s: s.seconds_per_task, digits=3)]))
     parts.append("## With the gain-margin requirement (ASR, %)\n\nThe final design of each row checked again with "
                  "the task's `gain_margin_min` added.\n\n"
-                 + _table("method", _ours(runs, lambda s: s.asr, field="success_gm") + paper(metrics.PAPER_ASR_GM)))
+                 + table(ours(lambda s: s.asr, field="success_gm") + paper(metrics.PAPER_ASR_GM)))
     if plots:
         section = ["## Convergence\n\nNormalised errors (docs/metrics.md) averaged over the tasks of each type at every "
                    "iteration (a finished run keeps its last value), and the ASR each iteration budget would give."]

@@ -49,7 +49,7 @@ from controlagent.limits import MAX_JOBS, MAX_TRIALS, MAX_WORKERS
 from controlagent.llm.runtime import physical_cores
 from controlagent.outputs import OutputError, open_fd, prepare_dir, write_text
 from controleval.methods import Row, RunConfig, Solver
-from controleval.tasks import TASK_TYPES, Task, dumps_tasks, load_tasks
+from controleval.tasks import ALL_TYPES, ENGINEERING_TYPES, TASK_TYPES, Task, dumps_tasks, load_tasks
 
 RESULTS = "results.jsonl"
 MANIFEST = "manifest.json"
@@ -79,14 +79,24 @@ class TaskSet:
     note: str = ""
 
 
-def load_task_set(source: str) -> TaskSet:
-    """``builtin`` (the shipped ControlEval data, else the generated set) or a directory.
+#: Task sets known by name (``--tasks NAME``), besides a directory path.
+BUILTIN_SETS: tuple[str, ...] = ("builtin", "engineering")
 
-    A directory uses the authors' layout: any of the ten ``<type>_data.json`` files.
+
+def load_task_set(source: str) -> TaskSet:
+    """``builtin`` (the shipped ControlEval data, else the generated set), ``engineering``
+    (the engineering suite, :mod:`controleval.engineering`) or a directory.
+
+    A directory uses the authors' layout: any of the ten ``<type>_data.json`` files (or
+    the suite's family files).
     """
+    if source == "engineering":
+        data = resources.files("controleval").joinpath("data", "engineering")
+        with resources.as_file(data) as path:
+            return TaskSet(load_tasks(path, ENGINEERING_TYPES), "builtin:engineering")
     if source != "builtin":
         path = Path(source).expanduser()
-        return TaskSet(load_tasks(path), str(path.resolve()))
+        return TaskSet(load_tasks(path, ALL_TYPES), str(path.resolve()))
     data = resources.files("controleval").joinpath("data")
     if data.is_dir() and any(data.joinpath(f"{t}_data.json").is_file() for t in TASK_TYPES):
         with resources.as_file(data) as path:
@@ -102,16 +112,16 @@ def select_tasks(tasks: Mapping[str, Sequence[Task]], types: Sequence[str] | Non
                  limit: int | None = None) -> dict[str, list[Task]]:
     """The chosen types in the paper's order, each cut to its first ``limit`` tasks."""
     if types:
-        unknown = [t for t in types if t not in TASK_TYPES]
+        unknown = [t for t in types if t not in ALL_TYPES]
         if unknown:
-            raise RunError(f"unknown task type(s) {', '.join(unknown)}; known: {', '.join(TASK_TYPES)}")
+            raise RunError(f"unknown task type(s) {', '.join(unknown)}; known: {', '.join(ALL_TYPES)}")
         absent = [t for t in types if t not in tasks]
         if absent:
             raise RunError(f"task type(s) {', '.join(absent)} are not in this task set; it has "
                            f"{', '.join(tasks) or 'none'}")
     if limit is not None and limit < 1:
         raise RunError(f"--limit must be at least 1, got {limit}")
-    chosen = [t for t in TASK_TYPES if t in tasks and (not types or t in types)]
+    chosen = [t for t in ALL_TYPES if t in tasks and (not types or t in types)]
     return {t: list(tasks[t])[:limit] for t in chosen}
 
 

@@ -15,6 +15,7 @@ task carries one; readers of the original layout ignore it.
 
 from __future__ import annotations
 
+import hashlib
 import json
 import logging
 import math
@@ -42,6 +43,15 @@ TASK_TYPES: tuple[str, ...] = (
     "first_order_w_delay",
     "higher_order",
 )
+
+#: The engineering suite's families (:mod:`controleval.engineering`), task types of their own.
+ENGINEERING_TYPES: tuple[str, ...] = (
+    "integrator", "double_integrator", "integrator_lags", "unstable", "nonminimum_phase",
+    "resonance", "delay_lag", "delay_two_lags", "time_scale",
+)
+
+#: Every task type a task set may hold: ControlEval's ten, then the suite's families.
+ALL_TYPES: tuple[str, ...] = TASK_TYPES + ENGINEERING_TYPES
 
 #: Task types whose plants carry a delay (their files hold a ``tau`` key).
 DELAY_TYPES = frozenset({"first_order_w_delay"})
@@ -105,6 +115,31 @@ class Task:
         if self.witness is not None:
             out["witness"] = list(self.witness)
         return out
+
+
+def content_key(plant: Mapping[str, Any], requirements: Mapping[str, Any]) -> str:
+    """A task's identity from what it asks (plant and requirements, 6 digits), never its name.
+
+    Two tasks with the same key pose the same design problem, whatever file or type they
+    came from; the fine-tuning data uses it to keep evaluation tasks out of training.
+
+    >>> content_key({"num": [1], "den": [1, 2], "delay": 0}, {"phase_margin_min": 60,
+    ...     "settling_time_min": 0.5, "settling_time_max": 3})[:12]
+    '4a5b0f0ac3c5'
+    """
+    def six(values: Any) -> list[str]:
+        return [f"{float(v):.6g}" for v in values]
+
+    ident = {"num": six(plant.get("num") or []), "den": six(plant.get("den") or []),
+             "delay": six([plant.get("delay") or 0.0]),
+             "req": six(requirements.get(k) or 0.0 for k in ("phase_margin_min", "settling_time_min",
+                                                                  "settling_time_max"))}
+    return hashlib.sha256(json.dumps(ident, sort_keys=True).encode()).hexdigest()
+
+
+def task_key(task: Task) -> str:
+    """:func:`content_key` of a task."""
+    return content_key(task.plant.to_dict(), task.requirements.to_dict())
 
 
 def task_file(directory: str | os.PathLike[str], task_type: str) -> Path:
