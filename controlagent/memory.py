@@ -105,17 +105,22 @@ def _two(x: float) -> str:
 
 
 def best_attempt(attempts: Sequence[Attempt], req: Requirements) -> Attempt | None:
-    """The successful attempt, else the closest failure (stable first, then smallest errors)."""
+    """The successful attempt, else the closest *stable* failure (smallest errors), else None.
+
+    An unstable loop is never returned as the closest design: a result with no stable
+    attempt has no design to offer (``docs/design-loop.md``).
+    """
     scored = []
     for i, a in enumerate(attempts):
         if a.performance is None:
             continue
         if a.success:
             return a
+        if not a.performance.stable:
+            continue
         err = normalised_errors(a.performance, req)
         ts = err["settling_time_error"]
-        score = (0 if a.performance.stable else 1, (ts if ts is not None else 1e9) + abs(err["phase_margin_error"]), i)
-        scored.append((score, a))
+        scored.append((((ts if ts is not None else 1e9) + abs(err["phase_margin_error"]), i), a))
     return min(scored, key=lambda s: s[0])[1] if scored else None
 
 

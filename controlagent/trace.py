@@ -13,7 +13,10 @@ Every record carries ``"trace_version": 1`` and ``"kind"``:
   next prompt carries), ``error``, ``tokens`` ({prompt, completion}), ``seconds``,
   ``teach`` (false for a teacher's deliberately wrong start, which is never trained on;
   added within version 1, so a missing field reads as true).
-* ``"final"``: ``task``, ``agent``, ``success``, ``iterations``, ``parameter``,
+* ``"resample"``: ``task``, ``iteration``, ``repeats`` (the memory line an answer
+  repeated), ``raw_answer``, ``tokens``: a model call whose answer repeated a measured
+  design, so it was asked again (same prompt, another seed) instead of being measured.
+* ``"final"``: ``task``, ``agent``, ``success``, ``iterations``, ``resamples``, ``parameter``,
   ``controller``, ``metrics``, ``verdicts``, ``reason``, ``tokens``, ``seconds``.
 
 Traces never hold secrets: API keys live in environment variables that no record reads.

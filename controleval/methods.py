@@ -171,6 +171,7 @@ class Row:
     tokens: dict[str, int] = field(default_factory=lambda: {"prompt": 0, "completion": 0})
     seconds: float = 0.0
     protocol: str = "assisted"  # rows written before protocols existed were assisted runs
+    resamples: int = 0  # model calls whose answer repeated a measured design (rows before: 0)
 
     @property
     def key(self) -> tuple[str, int, int]:
@@ -246,7 +247,9 @@ def _single(attempt: Attempt, agent: int, answer: Answer, seconds: float, names:
         reason = "the single design fails: " + attempt.assessment.feedback()
     else:
         reason = f"no usable design: {attempt.error}"
-    best = attempt if attempt.performance is not None else None
+    if attempt.performance is not None and not attempt.performance.stable:
+        reason = "no stable design found: the single design is unstable"
+    best = attempt if attempt.performance is not None and attempt.performance.stable else None
     return DesignResult(attempt.success, agent, 1, [attempt], best, reason, answer.prompt_tokens,
                         answer.completion_tokens, seconds, names)
 
@@ -374,4 +377,4 @@ def _row(task: Task, trial: int, method: str, result: DesignResult, protocol: st
                       and assess(best.performance, task.requirements_with_gain_margin()).success)
     return Row(task.type, task.id, trial, method, result.agent, bool(d["success"]), success_gm, result.iterations,
                d["parameters"], d["controller"], d["metrics"], d["verdicts"], d["reason"], d["tokens"],
-               round(result.seconds, 6), protocol)
+               round(result.seconds, 6), protocol, result.resamples)

@@ -132,3 +132,53 @@ def test_router_cross_checks_the_llm_against_the_computed_class():
     assert trusted.agent == 4 and trusted.computed_agent == 1
     computed = route(parse_plant("8.79*exp(-0.14s)/(s+4)"), REQ)
     assert computed.agent == 5 and "delay 0.14 s" in computed.analysis
+
+
+class Sampling(Scripted):
+    """A scripted proposer that says it samples, so the loop resamples its repeated designs."""
+
+    samples = True
+
+    def propose(self, messages, schema, context, options):
+        self.options = getattr(self, "options", []) + [options]
+        return super().propose(messages, schema, context, options)
+
+
+def test_a_repeated_design_is_resampled_not_measured_again(tmp_path):
+    script = Sampling([ans(0.5, 3.16), ans(0.5, 3.16), ans(0.5, 3.1601), ans(3.0, 3.16)])
+    path = tmp_path / "trace.jsonl"
+    with TraceWriter(path) as tw:
+        result = run_design(DEMO, REQ, script, options=LoopOptions(seed=5, temperature=0.2), trace=tw, task="t")
+    assert result.success and result.iterations == 2 and result.resamples == 2
+    assert [a.parameter for a in result.attempts] == [[0.5, 3.16], [3.0, 3.16]]
+    assert result.prompt_tokens == 4 * 100  # every call counts, measured or not
+    assert script.prompts[1] == script.prompts[2] == script.prompts[3]  # the same prompt, sampled again
+    assert [o.seed for o in script.options] == [5, 5, 5 + 7919, 5 + 2 * 7919]
+    assert script.options[2].temperature >= 0.8 and script.options[1].temperature == 0.2
+    recs = list(read_trace(path))
+    assert [r["kind"] for r in recs] == ["iteration", "resample", "resample", "iteration", "final"]
+    assert recs[1]["repeats"] == 1 and recs[-1]["resamples"] == 2
+    assert result.to_dict()["resamples"] == 2
+
+
+def test_resampling_gives_up_after_its_limit_and_rules_are_never_resampled():
+    stuck = Sampling([ans(0.5, 3.16)] * 4 + [ans(3.0, 3.16)])
+    result = run_design(DEMO, REQ, stuck)
+    assert result.resamples == 2 and [a.parameter for a in result.attempts][:2] == [[0.5, 3.16]] * 2
+    rule = Scripted([ans(0.5, 3.16), ans(0.5, 3.16), ans(3.0, 3.16)])  # no `samples`: asked once per iteration
+    result = run_design(DEMO, REQ, rule)
+    assert result.resamples == 0 and result.iterations == 3
+
+
+def test_no_unstable_loop_is_offered_as_the_closest_design():
+    unstable = parse_plant("3/(s-1)")
+    req = Requirements(60, 0.2, 2.0, 1e-4)
+    only_unstable = run_design(unstable, req, Scripted([ans(0.1, 3.0), ans(0.2, 3.0)]), options=LoopOptions(max_iter=2))
+    assert all(not a.performance.stable for a in only_unstable.attempts)
+    assert only_unstable.best is None and not only_unstable.success
+    assert "no stable design found in 2 iteration(s)" in only_unstable.reason
+    assert only_unstable.to_dict()["controller"] is None
+    mixed = run_design(unstable, req, Scripted([ans(0.1, 3.0), ans(2.5, 3.0), ans(0.2, 3.0)]),
+                       options=LoopOptions(max_iter=3))
+    assert mixed.best.parameter == [2.5, 3.0] and mixed.best.performance.stable
+    assert "best stable design" in mixed.reason

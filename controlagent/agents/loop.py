@@ -9,6 +9,7 @@ counts as an iteration; nothing in an answer can crash the loop.
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import time
 from dataclasses import dataclass, field
@@ -113,11 +114,13 @@ class DesignResult:
     completion_tokens: int = 0
     seconds: float = 0.0
     knob_names: Sequence[str] = field(default_factory=tuple)
+    resamples: int = 0  # model calls whose answer repeated a measured design (not evaluated)
 
     def to_dict(self) -> dict[str, Any]:
         b = self.best
         return {
             "success": self.success, "agent": self.agent, "iterations": self.iterations,
+            "resamples": self.resamples,
             "parameters": dict(zip(self.knob_names, b.parameter)) if b and b.parameter else None,
             "controller": b.controller.to_dict() if b and b.controller else None,
             "metrics": b.performance.to_dict() if b and b.performance else None,
@@ -225,6 +228,39 @@ def realise(answer: Answer, spec: AgentSpec, plant: Plant, req: Requirements, py
     return Attempt(values, perf, assess(perf, req), controller, design)
 
 
+#: Extra model calls per iteration while the answer repeats a design already measured.
+MAX_RESAMPLES = 2
+#: The sampling temperature of such a call (at least): a repeat at T = 0.2 tends to repeat again.
+RESAMPLE_TEMPERATURE = 0.8
+#: Knobs within this relative distance of a measured design's count as the same design.
+REPEAT_TOLERANCE = 5e-3
+
+
+def repeats(parsed: Any, attempts: Sequence[Attempt]) -> int | None:
+    """The 1-based memory line whose knobs an answer repeats, or None.
+
+    >>> a = Attempt([4.5, 3.0])
+    >>> repeats({"parameter": [4.5, 3]}, [Attempt([2.0, 3.0]), a]), repeats({"parameter": [4.8, 3]}, [a])
+    (2, None)
+    """
+    values = parsed.get("parameter") if isinstance(parsed, dict) else None
+    if not isinstance(values, list) or not all(isinstance(v, (int, float)) and not isinstance(v, bool)
+                                               for v in values):
+        return None
+    for i, a in enumerate(attempts):
+        if a.performance is None or len(a.parameter) != len(values):
+            continue
+        if all(math.isclose(v, w, rel_tol=REPEAT_TOLERANCE, abs_tol=1e-12) for v, w in zip(values, a.parameter)):
+            return i + 1
+    return None
+
+
+def resample_options(options: LoopOptions, n: int) -> LoopOptions:
+    """Sampling settings of the ``n``-th resample: another seed and a warmer temperature."""
+    seed = None if options.seed is None else (options.seed + 7919 * n) % (2**32 - 1)
+    return dataclasses.replace(options, seed=seed, temperature=max(options.temperature or 0.0, RESAMPLE_TEMPERATURE))
+
+
 def trace_iteration(trace: TraceWriter, task: str | None, agent: int, proposer: Proposer, k: int,
                     messages: list[dict[str, str]], answer: Answer, attempt: Attempt) -> None:
     """Write one ``iteration`` record (schema in :mod:`controlagent.trace`)."""
@@ -263,16 +299,27 @@ def _run_design(plant: Plant, req: Requirements, proposer: Proposer, spec: Agent
     memory = DesignMemory(spec.knob_names)
     schema = spec.schema() if options.python_agent else COEFFICIENT_SCHEMA
     start = time.perf_counter()
-    ptok = ctok = 0
+    ptok = ctok = resamples = 0
     for k in range(1, budget + 1):
         table = current_table(spec, plant, req, memory, options)
         messages = build_messages(spec, plant, req, memory, options, table)
         context = DesignContext(spec, plant, req, tuple(memory.attempts), table)
         answer = proposer.propose(messages, schema, context, options)
-        attempt = realise(answer, spec, plant, req, options.python_agent)
-        memory.add(attempt)
         ptok += answer.prompt_tokens
         ctok += answer.completion_tokens
+        for n in range(1, MAX_RESAMPLES + 1 if getattr(proposer, "samples", False) else 1):
+            line = repeats(answer.parsed, memory.attempts) if options.python_agent else None
+            if line is None:
+                break
+            if trace is not None:
+                trace.write("resample", task=task, iteration=k, repeats=line, raw_answer=answer.text,
+                            tokens={"prompt": answer.prompt_tokens, "completion": answer.completion_tokens})
+            resamples += 1
+            answer = proposer.propose(messages, schema, context, resample_options(options, n))
+            ptok += answer.prompt_tokens
+            ctok += answer.completion_tokens
+        attempt = realise(answer, spec, plant, req, options.python_agent)
+        memory.add(attempt)
         if trace is not None:
             trace_iteration(trace, task, spec.number, proposer, k, messages, answer, attempt)
         if on_iteration is not None:
@@ -284,11 +331,14 @@ def _run_design(plant: Plant, req: Requirements, proposer: Proposer, spec: Agent
     if success:
         reason = f"requirements met at iteration {len(memory.attempts)}"
     elif best is None:
-        reason = f"no usable design in {len(memory.attempts)} iteration(s)"
+        measured = any(a.performance is not None for a in memory.attempts)
+        reason = (f"no stable design found in {len(memory.attempts)} iteration(s)" if measured
+                  else f"no usable design in {len(memory.attempts)} iteration(s)")
     else:
-        reason = f"budget of {budget} iteration(s) spent; closest design: " + (best.assessment.feedback() if best.assessment else "")
+        reason = (f"budget of {budget} iteration(s) spent; best stable design: "
+                  + (best.assessment.feedback() if best.assessment else ""))
     result = DesignResult(success, spec.number, len(memory.attempts), memory.attempts, best, reason, ptok, ctok,
-                          time.perf_counter() - start, spec.knob_names)
+                          time.perf_counter() - start, spec.knob_names, resamples)
     if trace is not None:
         trace.write("final", task=task, **result.to_dict())
     return result

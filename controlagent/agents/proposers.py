@@ -27,6 +27,8 @@ from controlagent.config import ConfigError, load_config
 class ChatProposer:
     """Adapts a :class:`controlagent.llm.base.ChatBackend` to the design loop."""
 
+    samples = True  # another seed can give another answer, so a repeated design is resampled
+
     def __init__(self, chat_backend: Any, adapter: str | None = None):
         self.chat_backend: Any = chat_backend
         self.backend = chat_backend.name
@@ -68,6 +70,8 @@ class RuleProposer:
     is the share of tasks whose first answer is a deliberately wrong bandwidth (marked
     ``teach=False``), so teacher traces also show how to recover from feedback.
     """
+
+    samples = False  # a pure function of the prompt's facts: asking again repeats the answer
 
     def __init__(self, rule: str = "expert", perturb: float = 0.0, seed: int = 0):
         if rule not in RULES:

@@ -80,9 +80,17 @@ def _unstable_run(history: Sequence[Any]) -> int:
 
 
 def _middle(a: float, b: float) -> tuple[float, str]:
-    """The middle of a bracket, the sum written out first."""
-    total = round_to(a + b, 3)
+    """The middle of a bracket, the sum written out first.
+
+    Two significant digits, or more when two would land back on an end of the bracket
+    (``between 4.5 and 4.6``: 4.55, not 4.5 again).
+    """
+    total = round_to(a + b, 4)
     m = round_to(total / 2, 2)
+    for digits in (3, 4):
+        if m not in (round_to(a, 4), round_to(b, 4)):
+            break
+        m = round_to(total / 2, digits)
     return m, f"between {number(a)} and {number(b)}: {number(a)}+{number(b)} = {number(total)}; /2 = {number(m)}"
 
 
