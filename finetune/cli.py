@@ -38,6 +38,9 @@ def teacher_command(
     protocol: str = typer.Option("assisted", "--protocol", help="paper or assisted: the prompts the traces hold."),
     teacher: Optional[str] = typer.Option(None, "--teacher", help="Rule method that answers: expert or stepwise "
                                           "(default: expert when assisted, stepwise when paper)."),
+    engineering: int = typer.Option(0, "--engineering", min=0, max=500, help="Also this many random plants of each "
+                                    "engineering family per seed (integrators, RHP zeros, resonances, delays, "
+                                    "time scales from ms to hours)."),
 ) -> None:
     """Run a rule-based teacher on generated tasks and keep its design traces."""
     from controlagent.finetune.data import run_teacher
@@ -50,7 +53,59 @@ def teacher_command(
     try:
         chosen = [t.strip() for t in types.split(",") if t.strip()] if types else None
         for d in run_teacher(seed_list, out, compact=compact, types=chosen, limit=limit, workers=workers,
-                             perturb=perturb, progress=not quiet, protocol=protocol, teacher=teacher):
+                             perturb=perturb, progress=not quiet, protocol=protocol, teacher=teacher,
+                             engineering=engineering):
+            typer.echo(str(d))
+    except (ControlAgentError, ValueError) as exc:
+        _fail(exc)
+
+
+@finetune_app.command("collect")
+@cli_command
+def collect_command(
+    seeds: str = typer.Option(..., "--seeds", help="Comma-separated training seeds (never 0, the evaluation set)."),
+    out: Path = typer.Option(..., "--out", help="Folder for one run directory per seed."),
+    protocol: str = typer.Option("paper", "--protocol", help="paper or assisted: the prompts the agent reads."),
+    backend: Optional[str] = typer.Option(None, "--backend", help="llamacpp (default) or openai."),
+    model: Optional[str] = typer.Option(None, "--model", help="Registry name or GGUF path; the served model's name "
+                                        "for openai."),
+    adapter: Optional[str] = typer.Option(None, "--adapter", help="LoRA adapter (llamacpp; default: the protocol's "
+                                          "shipped specialist; 'none' for the bare model)."),
+    base_url: Optional[str] = typer.Option(None, "--base-url", help="OpenAI-compatible server root, e.g. "
+                                           "http://127.0.0.1:8080/v1."),
+    api_key_env: Optional[str] = typer.Option(None, "--api-key-env", help="Name of the variable holding the key."),
+    temperature: float = typer.Option(0.7, "--temperature", help="Sampling temperature (> 0 gives varied traces)."),
+    trials: int = typer.Option(1, "--trials", min=1, max=100, help="Samples per task."),
+    types: Optional[str] = typer.Option(None, "--types", help="Comma-separated task types (default all)."),
+    limit: Optional[int] = typer.Option(None, "--limit", help="First N tasks of each type."),
+    engineering: int = typer.Option(0, "--engineering", min=0, max=500, help="Also this many random plants of each "
+                                    "engineering family per seed."),
+    compact: Optional[bool] = typer.Option(None, "--compact/--full", help="Prompt variant (default: compact for "
+                                           "llama.cpp, full for openai)."),
+    workers: int = typer.Option(1, "--workers"),
+    quiet: bool = typer.Option(False, "--quiet", help="No progress bars."),
+) -> None:
+    """Run any agent (the specialist, a larger GGUF, an endpoint) on training tasks and keep its traces.
+
+    ``finetune data`` then keeps the trajectories Python verified, the shortest per task.
+    """
+    from controleval.methods import RunConfig
+    from controlagent.finetune.data import run_agent
+
+    try:
+        seed_list = [int(x) for x in seeds.split(",") if x.strip()]
+    except ValueError:
+        _fail(ValueError(f"--seeds must be comma-separated integers, got {seeds!r}"))
+        return
+    try:
+        chosen = [t.strip() for t in types.split(",") if t.strip()] if types else None
+        config = RunConfig("controlagent", backend=backend, model=model, adapter=adapter, base_url=base_url,
+                           api_key_env=api_key_env, temperature=temperature, protocol=protocol,
+                           compact=(backend or "llamacpp") == "llamacpp" if compact is None else compact,
+                           seed=seed_list[0] if seed_list else 0)
+        config.check()
+        for d in run_agent(seed_list, out, config, types=chosen, limit=limit, trials=trials, workers=workers,
+                           engineering=engineering, progress=not quiet):
             typer.echo(str(d))
     except (ControlAgentError, ValueError) as exc:
         _fail(exc)
@@ -64,12 +119,17 @@ def data_command(
     include_failed: bool = typer.Option(False, "--include-failed", help="Keep trajectories that did not succeed."),
     validation: float = typer.Option(0.1, "--validation", help="Fraction of tasks held out."),
     seed: int = typer.Option(0, "--seed", help="Seed of the by-task split."),
+    keep: str = typer.Option("shortest", "--keep", help="shortest: per task (and kind of start) only the "
+                             "trajectories of the fewest iterations; all: every verified one."),
 ) -> None:
-    """Build the chat-format SFT dataset from design traces."""
+    """Build the chat-format SFT dataset from verified design traces of any agent.
+
+    Traces of evaluation tasks (seed 0, the shipped files, the engineering suite) are refused.
+    """
     from controlagent.finetune.data import build_dataset
 
     try:
-        stats = build_dataset(runs, out, include_failed=include_failed, validation=validation, seed=seed)
+        stats = build_dataset(runs, out, include_failed=include_failed, validation=validation, seed=seed, keep=keep)
     except ControlAgentError as exc:
         _fail(exc)
     typer.echo(json.dumps({k: stats[k] for k in ("train", "validation")}, indent=2))

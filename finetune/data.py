@@ -47,10 +47,59 @@ def perturbed_tasks(tasks: Sequence[Task], share: float, seed: int) -> list[Task
     return [t for t in tasks if id(t) in chosen]
 
 
+def training_task_set(seed: int, n: int | None = None, types: Sequence[str] | None = None,
+                      limit: int | None = None, engineering: int = 0) -> dict[str, list[Task]]:
+    """The generated training tasks of one seed: ControlEval's nine types, random higher-order
+    plants (never the curated 50) and, with ``engineering`` > 0, that many random plants of
+    each engineering family (:func:`controleval.engineering.training_tasks`)."""
+    from controleval.engineering import training_tasks as engineering_tasks
+    from controleval.generate import TASKS_PER_TYPE, generate
+    from controleval.higher_order import training_tasks
+
+    if seed in (EVAL_SEED,) or seed < 0:
+        raise FinetuneError(f"seed {seed} is the evaluation set (or negative); train on other seeds, e.g. 1000+")
+    tasks = generate(seed, n or TASKS_PER_TYPE)
+    if types is None or "higher_order" in types:
+        tasks["higher_order"] = training_tasks(seed, min(n or TASKS_PER_TYPE, limit or TASKS_PER_TYPE))
+    if engineering:
+        from controleval.engineering import DRAWS
+
+        wanted = tuple(f for f in DRAWS if types is None or f in types)
+        if wanted:
+            tasks.update(engineering_tasks(seed, min(engineering, limit or engineering), wanted))
+    return tasks
+
+
+def run_agent(seeds: Sequence[int], out: str | Path, config: Any, *, types: Sequence[str] | None = None,
+              limit: int | None = None, trials: int = 1, workers: int = 1, engineering: int = 0,
+              progress: TextIO | None | bool = True) -> list[Path]:
+    """Run any agent (a :class:`controleval.methods.RunConfig`) on the training tasks of each seed.
+
+    The traces of an LLM agent (the local specialist sampling at T > 0, a larger GGUF, an
+    OpenAI-compatible endpoint) become training data the same way a rule teacher's do:
+    ``finetune data`` keeps the trajectories Python verified. One run directory per seed,
+    ``out/seed-<seed>``, resumable like any eval run.
+    """
+    from controleval.runner import TaskSet, run
+
+    if not seeds:
+        raise FinetuneError("give at least one seed")
+    stream = sys.stderr if progress is True else (progress or None)
+    dirs = []
+    for seed in dict.fromkeys(seeds):
+        tasks = training_task_set(seed, types=types, limit=limit, engineering=engineering)
+        run_dir = Path(out) / f"seed-{seed}"
+        command = ["controlagent", "finetune", "collect", "--seeds", str(seed), "--protocol", config.run_protocol]
+        run(TaskSet(tasks, f"generated-seed-{seed}"), config, run_dir, types=types, limit=limit, trials=trials,
+            workers=workers, command=command, progress=stream)
+        dirs.append(run_dir)
+    return dirs
+
+
 def run_teacher(seeds: Sequence[int], out: str | Path, *, compact: bool = True, types: Sequence[str] | None = None,
                 limit: int | None = None, n: int | None = None, workers: int = 1, perturb: float = 0.4,
                 progress: TextIO | None | bool = True, protocol: str = "assisted",
-                teacher: str | None = None) -> list[Path]:
+                teacher: str | None = None, engineering: int = 0) -> list[Path]:
     """Run a rule teacher on ``generate(seed)`` tasks, one run directory per seed under `out`.
 
     The teacher is ``teacher`` (a rule method: ``expert``, ``stepwise``), by default the
@@ -67,10 +116,9 @@ def run_teacher(seeds: Sequence[int], out: str | Path, *, compact: bool = True, 
     and only those, each from a deliberately wrong first bandwidth (traced with
     ``teach: false`` and never a training target; the expert is run with ``perturb=1``
     on them), so the data also holds prompts with memory and feedback and the expert's
-    recovery from them.
+    recovery from them. ``engineering`` adds that many random plants of each engineering
+    family per seed (:func:`training_task_set`).
     """
-    from controleval.generate import TASKS_PER_TYPE, generate
-    from controleval.higher_order import training_tasks
     from controleval.methods import RunConfig
     from controleval.runner import BUILTIN_SEED, TaskSet, run, select_tasks
 
@@ -84,10 +132,10 @@ def run_teacher(seeds: Sequence[int], out: str | Path, *, compact: bool = True, 
     stream = sys.stderr if progress is True else (progress or None)
     dirs = []
     for seed in dict.fromkeys(seeds):
-        tasks = generate(seed, n or TASKS_PER_TYPE)
-        if types is None or "higher_order" in types:
-            tasks["higher_order"] = training_tasks(seed, min(n or TASKS_PER_TYPE, limit or TASKS_PER_TYPE))
+        tasks = training_task_set(seed, n, types, limit, engineering)
         command = ["controlagent", "finetune", "teacher", "--seeds", str(seed), "--perturb", str(perturb)]
+        if engineering:
+            command += ["--engineering", str(engineering)]
         clean = TaskSet(tasks, f"generated-seed-{seed}")
         passes = [("", clean, types, limit, 0.0)]
         if perturb:
@@ -139,34 +187,125 @@ def trace_files(run_dirs: Iterable[str | Path]) -> list[Path]:
     return files
 
 
+def _task_record(records: Sequence[dict[str, Any]]) -> dict[str, Any] | None:
+    """The record saying what was asked: a benchmark ``task`` record, else a design's ``route``."""
+    return next((r for r in records if r.get("kind") == "task"), None) or \
+        next((r for r in records if r.get("kind") == "route" and r.get("plant")), None)
+
+
 def _task_key(record: dict[str, Any] | None, path: Path) -> str:
-    """A task's identity from its content (plant, requirements, type), so seeds never collide."""
-    if record is None:
+    """A task's identity from its content (plant and requirements), so seeds never collide."""
+    if record is None or not isinstance(record.get("plant"), dict) or not isinstance(record.get("requirements"), dict):
         return f"file:{path.resolve()}"
-    ident = {k: record.get(k) for k in ("type", "plant", "requirements", "gain_margin_min", "overshoot_max")}
-    return hashlib.sha256(json.dumps(ident, sort_keys=True).encode()).hexdigest()[:16]
+    from controleval.tasks import content_key
+
+    return content_key(record["plant"], record["requirements"])[:16]
 
 
-def examples_from_trace(path: Path, include_failed: bool = False) -> list[Example]:
-    """The examples of one trace file: none when its trajectory failed (unless `include_failed`)."""
+def verified(records: Sequence[dict[str, Any]]) -> bool:
+    """Whether the trajectory's final controller meets the task's requirements when Python
+    measures it again from the trace's numbers alone (a trace's own ``success`` is not trusted)."""
+    from controlagent.analysis import evaluate
+    from controlagent.loopshape import Controller
+    from controlagent.plant import Plant
+    from controlagent.requirements import Requirements, assess
+
+    task = _task_record(records)
+    final = next((r for r in reversed(records) if r.get("kind") == "final"), None)
+    if task is None or final is None or not isinstance(final.get("controller"), dict):
+        return False
+    try:
+        plant, ctrl = task["plant"], final["controller"]
+        g = Plant.from_coeffs(plant["num"], plant["den"], plant.get("delay") or 0.0)
+        k = Controller.from_coeffs(ctrl["num"], ctrl["den"])
+        return assess(evaluate(g, k), Requirements.from_dict(task["requirements"])).success
+    except (ControlAgentError, ArithmeticError, ValueError, TypeError, KeyError):
+        return False
+
+
+@dataclass(frozen=True)
+class Trajectory:
+    """The trainable examples of one successful design loop, with its length and start."""
+
+    examples: list[Example]
+    task: str
+    iterations: int
+    perturbed: bool  # its first answer was a teacher's deliberate bad start
+    verified: bool  # it succeeded, and Python confirmed that from the trace's numbers
+
+
+def trajectory_from_trace(path: Path) -> Trajectory | None:
+    """One trace file as a trajectory; None when it is unfinished."""
     records = list(read_trace(path))
-    task_record = next((r for r in records if r["kind"] == "task"), None)
     finals = [r for r in records if r["kind"] == "final"]
     if not finals:
-        return []  # an unfinished trajectory teaches nothing reliable
-    if not include_failed and not finals[-1].get("success"):
-        return []
-    task = _task_key(task_record, path)
+        return None  # an unfinished trajectory teaches nothing reliable
+    ok = bool(finals[-1].get("success")) and verified(records)
+    task = _task_key(_task_record(records), path)
     out = []
-    for r in records:
-        if r["kind"] != "iteration" or not isinstance(r.get("raw_answer"), str) or not r["raw_answer"]:
+    iterations = [r for r in records if r["kind"] == "iteration"]
+    for r in iterations:
+        if not isinstance(r.get("raw_answer"), str) or not r["raw_answer"]:
             continue
         if r.get("teach") is False:
             continue  # a teacher's deliberate bad start: its prompt-answer pair is not a target
         msgs = [{"role": m["role"], "content": m["content"]} for m in r["messages"]]
         out.append(Example(msgs, r["raw_answer"], task, int(r.get("agent") or 0), int(r.get("iteration") or 0),
                            str(path)))
+    perturbed = bool(iterations) and iterations[0].get("teach") is False
+    return Trajectory(out, task, len(iterations), perturbed, ok)
+
+
+def examples_from_trace(path: Path, include_failed: bool = False) -> list[Example]:
+    """The examples of one trace file: none when its trajectory failed or did not verify
+    (unless `include_failed`)."""
+    t = trajectory_from_trace(path)
+    return t.examples if t is not None and (t.verified or include_failed) else []
+
+
+def shortest(trajectories: Iterable[Trajectory]) -> list[Trajectory]:
+    """Per task and kind of start, the trajectories of the fewest iterations (ties all kept).
+
+    Several agents or samples that solved the same task teach its shortest solution; a
+    teacher's perturbed recovery is kept beside its clean run, since it starts elsewhere.
+    """
+    groups: dict[tuple[str, bool], list[Trajectory]] = {}
+    for t in trajectories:
+        groups.setdefault((t.task, t.perturbed), []).append(t)
+    out = []
+    for group in groups.values():
+        best = min(t.iterations for t in group)
+        out.extend(t for t in group if t.iterations == best)
     return out
+
+
+def evaluation_keys() -> dict[str, str]:
+    """Content keys of every builtin evaluation task (seed 0, the shipped files, the
+    engineering suite) and where each comes from, e.g. ``builtin:data first_order_unstable/3``."""
+    from controleval.generate import generate
+    from controleval.runner import BUILTIN_SEED, load_task_set
+    from controleval.tasks import task_key
+
+    sets = [load_task_set("builtin"), load_task_set("engineering")]
+    out: dict[str, str] = {}
+    for ts in sets:
+        for tasks in ts.tasks.values():
+            for t in tasks:
+                out.setdefault(task_key(t)[:16], f"{ts.source} {t.type}/{t.id}")
+    for tasks in generate(BUILTIN_SEED).values():
+        for t in tasks:
+            out.setdefault(task_key(t)[:16], f"generated-seed-{BUILTIN_SEED} {t.type}/{t.id}")
+    return out
+
+
+def check_contamination(trajectories: Iterable[Trajectory], files: Sequence[Path]) -> None:
+    """Refuse traces of evaluation tasks (matched by plant and requirements, not by name)."""
+    held = evaluation_keys()
+    for t in trajectories:
+        if t.task in held:
+            where = t.examples[0].source if t.examples else "a trace"
+            raise FinetuneError(f"{where} is a trace of the evaluation task {held[t.task]} (same plant and "
+                                f"requirements); training on evaluation tasks is refused: use generated seeds >= 1000")
 
 
 def dedupe(examples: Iterable[Example]) -> list[Example]:
@@ -228,33 +367,67 @@ def teacher_protocols(run_dirs: Sequence[str | Path]) -> list[str]:
 
 
 def build_dataset(run_dirs: Sequence[str | Path], out: str | Path, *, include_failed: bool = False,
-                  validation: float = 0.1, seed: int = 0) -> dict[str, Any]:
-    """Write a ``datasets.DatasetDict`` (train, validation) to `out` plus ``out/stats.json``."""
-    import datasets
+                  validation: float = 0.1, seed: int = 0, keep: str = "shortest") -> dict[str, Any]:
+    """Write a ``datasets.DatasetDict`` (train, validation) to `out` plus ``out/stats.json``.
 
+    Kept: trajectories that succeeded and that Python verified again from the trace
+    (:func:`verified`); with ``keep="shortest"`` (the default) only the shortest per task
+    and kind of start (:func:`shortest`). Traces of evaluation tasks are refused.
+    """
+    if keep not in ("shortest", "all"):
+        raise FinetuneError(f"--keep must be 'shortest' or 'all', got {keep!r}")
     files = trace_files(run_dirs)
-    raw = [ex for f in files for ex in examples_from_trace(f, include_failed)]
+    finished = [t for t in map(trajectory_from_trace, files) if t is not None]
+    check_contamination(finished, files)
+    good = [t for t in finished if t.verified or include_failed]
+    kept = shortest(good) if keep == "shortest" else good
+    raw = [ex for t in kept for ex in t.examples]
     examples = dedupe(raw)
     if not examples:
-        raise FinetuneError("no usable examples in the traces (no successful trajectory?)")
+        raise FinetuneError("no usable examples in the traces (no successful, verified trajectory?)")
     train, val = split_by_task(examples, validation, seed)
-    out = Path(out)
+    _save(examples_to_dataset(train, val), out)
+    stats = {
+        "teacher_seeds": teacher_seeds(run_dirs), "protocols": teacher_protocols(run_dirs),
+        "trace_files": len(files), "trajectories": {"finished": len(finished), "verified": sum(t.verified for t in finished),
+                                     "kept": len(kept)},
+        "keep": keep, "examples_before_dedup": len(raw), "include_failed": include_failed,
+        "validation_fraction": validation, "seed": seed,
+        "sources": sorted({str(Path(d).resolve()) for d in run_dirs}), "per_source": _per_source(run_dirs, kept),
+        "all": _stats(examples), "train": _stats(train), "validation": _stats(val),
+    }
+    (Path(out) / "stats.json").write_text(json.dumps(stats, indent=2) + "\n", encoding="utf-8")
+    return stats
+
+
+def _per_source(run_dirs: Sequence[str | Path], kept: Sequence[Trajectory]) -> dict[str, dict[str, Any]]:
+    """For each run directory given: its method, backend, model, adapter, protocol and the trajectories kept."""
+    out: dict[str, dict[str, Any]] = {}
+    for d in run_dirs:
+        root = Path(d).resolve()
+        manifests = [m for m in _manifests([d])]
+        out[str(root)] = {
+            "agents": sorted({json.dumps({k: m.get(k) for k in ("method", "backend", "model", "adapter", "protocol")},
+                                         sort_keys=True) for m in manifests}),
+            "kept": sum(1 for t in kept if t.examples and Path(t.examples[0].source).resolve().is_relative_to(root)),
+        }
+    return out
+
+
+def examples_to_dataset(train: Sequence[Example], val: Sequence[Example]) -> Any:
+    """The ``datasets.DatasetDict`` of the two splits (an empty split is left out)."""
+    import datasets
+
     features = datasets.Features({
         "messages": [{"role": datasets.Value("string"), "content": datasets.Value("string")}],
         "task": datasets.Value("string"), "agent": datasets.Value("int64"),
         "iteration": datasets.Value("int64"), "source": datasets.Value("string"),
     })
-    dd = datasets.DatasetDict({
+    return datasets.DatasetDict({
         name: datasets.Dataset.from_dict({k: [e.to_row()[k] for e in part] for k in features}, features=features)
         for name, part in (("train", train), ("validation", val)) if part  # an empty split cannot be reloaded
     })
+
+
+def _save(dd: Any, out: str | Path) -> None:
     dd.save_to_disk(str(out))
-    stats = {
-        "teacher_seeds": teacher_seeds(run_dirs), "protocols": teacher_protocols(run_dirs),
-        "trace_files": len(files), "examples_before_dedup": len(raw), "include_failed": include_failed,
-        "validation_fraction": validation, "seed": seed,
-        "sources": sorted({str(Path(d).resolve()) for d in run_dirs}),
-        "all": _stats(examples), "train": _stats(train), "validation": _stats(val),
-    }
-    (out / "stats.json").write_text(json.dumps(stats, indent=2) + "\n", encoding="utf-8")
-    return stats

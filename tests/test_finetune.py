@@ -205,3 +205,125 @@ def test_finetune_eval_compares_base_and_adapter_on_the_same_tasks(tmp_path: Pat
     assert "| 1st stb fast |" in table and "| overall |" in table
     assert "paper: ControlAgent" not in table and "(ControlAgent) are left out" in table  # assisted runs only
     assert res.stdout.strip().endswith(table.strip().splitlines()[-1])
+
+
+def test_data_refuses_traces_of_evaluation_tasks_by_content(tmp_path: Path) -> None:
+    """Traces of builtin evaluation tasks are refused with one line, also under another name."""
+    pytest.importorskip("datasets")
+    from typer.testing import CliRunner
+
+    from controlagent.cli import app
+    from controleval.runner import load_task_set
+    from controleval.tasks import save_tasks
+
+    runner = CliRunner()
+    for source in ("builtin", "engineering"):
+        run = tmp_path / f"eval-{source}"
+        res = runner.invoke(app, ["eval", "run", "--tasks", source, "--method", "stepwise", "--limit", "1",
+                                  "--out", str(run), "--quiet"])
+        assert res.exit_code == 0, res.output
+        res = runner.invoke(app, ["finetune", "data", str(run), "--out", str(tmp_path / f"data-{source}")])
+        assert res.exit_code == 2, res.output
+        assert res.output.count("\n") == 1 and "evaluation task" in res.output, res.output
+    # the same plant and requirements copied into a file of another name and type are still refused
+    task = load_task_set("builtin").tasks["first_order_unstable"][3]
+    renamed = tmp_path / "renamed"
+    from dataclasses import replace
+
+    save_tasks({"first_order_stable_fast": [replace(task, type="first_order_stable_fast", id=77)]}, renamed)
+    run = tmp_path / "eval-renamed"
+    assert runner.invoke(app, ["eval", "run", "--tasks", str(renamed), "--method", "stepwise", "--out", str(run),
+                               "--quiet"]).exit_code == 0
+    res = runner.invoke(app, ["finetune", "data", str(run), "--out", str(tmp_path / "data-renamed")])
+    assert res.exit_code == 2 and "first_order_unstable/3" in res.output, res.output
+
+
+def test_data_keeps_verified_and_shortest_trajectories(tmp_path: Path) -> None:
+    pytest.importorskip("datasets")
+    from controlagent.finetune.data import build_dataset, trajectory_from_trace
+
+    (run_dir,) = run_teacher([1237], tmp_path / "teacher", types=["first_order_stable_slow"], limit=3, perturb=0,
+                             progress=False, protocol="paper")
+    traces = sorted((run_dir / "traces").glob("*.jsonl"))
+    assert all(trajectory_from_trace(p).verified for p in traces)
+    # a copy of the first task's trace with a longer path to the same success: not kept
+    longer = tmp_path / "longer" / "traces"
+    longer.mkdir(parents=True)
+    records = [json.loads(x) for x in traces[0].read_text().splitlines()]
+    first_iteration = next(r for r in records if r["kind"] == "iteration")
+    padded = [records[0]] + [dict(first_iteration, raw_answer=first_iteration["raw_answer"] + " ")] * 3 + records[1:]
+    (longer / "a.jsonl").write_text("".join(json.dumps(r) + "\n" for r in padded))
+    # a trace claiming success whose controller does not meet the requirements: not verified
+    forged = tmp_path / "forged" / "traces"
+    forged.mkdir(parents=True)
+    final = dict(records[-1], success=True, controller={"num": [1e-3], "den": [1.0, 0.0]})
+    (forged / "b.jsonl").write_text("".join(json.dumps(r) + "\n" for r in [*records[:-1], final]))
+    assert not trajectory_from_trace(forged / "b.jsonl").verified
+    one = build_dataset([run_dir], tmp_path / "d1", validation=0.0)
+    both = build_dataset([run_dir, tmp_path / "longer", tmp_path / "forged"], tmp_path / "d2", validation=0.0)
+    assert both["all"]["examples"] == one["all"]["examples"]
+    assert both["trajectories"] == {"finished": len(traces) + 2, "verified": len(traces) + 1, "kept": len(traces)}
+    every = build_dataset([run_dir, tmp_path / "longer"], tmp_path / "d3", validation=0.0, keep="all")
+    assert every["all"]["examples"] > one["all"]["examples"]
+
+
+@pytest.mark.slow  # ~2 min on 2 cores: a server, two tasks over HTTP, model load from GGUF, 4 LoRA steps
+@pytest.mark.llm
+def test_distillation_from_an_endpoint_to_a_local_adapter(isolated_home: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """The documented recipe end to end: a stronger model behind an OpenAI-compatible server
+    (here a real local llama.cpp server with the paper specialist standing in for it) →
+    `finetune collect` traces → `finetune data` (verified only) → `train` → `export` → a
+    GGUF adapter that llama.cpp loads."""
+    needs_llama_cpp()
+    for module in ("torch", "transformers", "peft", "datasets", "gguf"):
+        pytest.importorskip(module)
+    import secrets
+    import subprocess
+    import sys
+    import time
+
+    from llm_fixtures import _wait_ready, free_port, stop
+    from typer.testing import CliRunner
+
+    from controlagent.cli import app
+    from controlagent.finetune.train import Recipe, train
+    from controlagent.llm.llamacpp import LlamaCppBackend
+
+    tmp = isolated_home
+    port, secret = free_port(), "sk-test-" + secrets.token_hex(8)
+    log = tmp / "server.log"
+    with log.open("wb") as out:
+        server = subprocess.Popen([sys.executable, "-m", "controlagent.llm.serve", "--model", SMOLLM2, "--lora_path",
+                                   "controlagent-paper-smollm2-135m", "--host", "127.0.0.1", "--port", str(port),
+                                   "--n_ctx", "2048", "--verbose", "False"], stdout=out, stderr=subprocess.STDOUT,
+                                  env={**__import__("os").environ, "API_KEY": secret})
+    base_url = f"http://127.0.0.1:{port}/v1"
+    try:
+        _wait_ready(server, base_url, secret, log, deadline=time.monotonic() + 90)
+        monkeypatch.setenv("TEACHER_KEY", secret)
+        runner = CliRunner()
+        res = runner.invoke(app, ["finetune", "collect", "--seeds", "1240", "--out", str(tmp / "collect"),
+                                  "--protocol", "paper", "--backend", "openai", "--base-url", base_url, "--model",
+                                  "teacher", "--api-key-env", "TEACHER_KEY", "--compact", "--temperature", "0.2",
+                                  "--types", "first_order_stable_moderate", "--limit", "2", "--quiet"])
+        assert res.exit_code == 0, res.output
+    finally:
+        stop(server)
+    run_dir = tmp / "collect" / "seed-1240"
+    manifest = json.loads((run_dir / "manifest.json").read_text())
+    assert manifest["backend"] == "openai" and manifest["protocol"] == "paper" and secret not in json.dumps(manifest)
+    assert all(secret not in p.read_text() for p in (run_dir / "traces").glob("*.jsonl"))
+    res = CliRunner().invoke(app, ["finetune", "data", str(run_dir), "--out", str(tmp / "data"), "--validation", "0"])
+    assert res.exit_code == 0, res.output
+    stats = json.loads((tmp / "data" / "stats.json").read_text())
+    assert stats["trajectories"]["verified"] >= 1 and stats["protocols"] == ["paper"]
+    recipe = Recipe(base=SMOLLM2, dataset=str(tmp / "data"), out=str(tmp / "run"), r=4, alpha=8.0, dropout=0.0,
+                    target_modules=["q_proj", "v_proj"], lr=1e-3, batch_size=1, max_steps=4, max_len=768, seed=0,
+                    checkpoint_every=4, limit=2)
+    final = train(recipe, progress=False)
+    res = CliRunner().invoke(app, ["finetune", "export", str(final), "--out", str(tmp / "student.gguf"),
+                                   "--register", "student"])
+    assert res.exit_code == 0, res.output
+    reply = LlamaCppBackend(SMOLLM2, n_ctx=2048, adapter="student").chat(
+        [{"role": "user", "content": "hi"}], temperature=0.0, max_tokens=4)
+    assert reply.error is None or reply.text
