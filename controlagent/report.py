@@ -68,6 +68,8 @@ def design_report(plant: Plant, req: Requirements, route: Route, result: DesignR
     lines += ["", "## Final controller", ""]
     if b is not None and b.controller is not None:
         lines += [f"`K(s) = {b.controller}`", "", "```", table, "```"]
+    elif any(a.performance is not None for a in result.attempts):
+        lines.append("No stable design was found: every measured design above is an unstable loop.")
     else:
         lines.append("No usable controller was produced.")
     for name, path in plots.items():

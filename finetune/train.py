@@ -252,7 +252,7 @@ class History:
 
     losses: list[float] = field(default_factory=list)  # one per step, from step 1
     val_losses: list[dict[str, float]] = field(default_factory=list)  # {"step", "loss"}
-    segments: list[dict[str, float]] = field(default_factory=list)  # {"start", "end", "seconds"}
+    segments: list[dict[str, Any]] = field(default_factory=list)  # {"start", "end", "seconds", "dataset"}
 
     @property
     def seconds(self) -> float:
@@ -264,6 +264,16 @@ class History:
         if segments is None:  # a checkpoint written before histories were kept
             segments = [{"start": 0, "end": meta.get("step", 0), "seconds": meta.get("train_seconds") or 0.0}]
         return cls(list(meta.get("losses", [])), list(meta.get("val_losses", [])), list(segments))
+
+
+def dataset_summary(path: str) -> dict[str, Any]:
+    """What a segment trained on: the dataset and, from its ``stats.json``, the sources,
+    seeds and counts (so each round of expert iteration is on record)."""
+    stats_file = Path(path) / "stats.json"
+    stats = json.loads(stats_file.read_text("utf-8")) if stats_file.is_file() else {}
+    keys = ("teacher_seeds", "protocols", "trajectories", "keep", "per_source")
+    return {"path": path, **{k: stats[k] for k in keys if k in stats},
+            "examples": {k: (stats.get(k) or {}).get("examples") for k in ("train", "validation")}}
 
 
 def _meta(recipe: Recipe, resolved: Any, model: Any, step: int, history: History) -> dict[str, Any]:
@@ -455,7 +465,7 @@ def _train(recipe: Recipe, resume: bool, progress: TextIO | None) -> Path:
     bare = model
     if acc:
         model, optimizer = acc.prepare(model, optimizer)
-    history.segments.append({"start": step, "end": step, "seconds": 0.0})
+    history.segments.append({"start": step, "end": step, "seconds": 0.0, "dataset": dataset_summary(recipe.dataset)})
     start, first = time.perf_counter(), step
 
     def save(where: Path, score: bool = True) -> None:
