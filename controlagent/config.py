@@ -14,7 +14,9 @@ other tables are left to other parts of controlagent.
 
 from __future__ import annotations
 
+import math
 import os
+import stat
 from dataclasses import dataclass, fields, replace
 from pathlib import Path
 from typing import Any
@@ -24,10 +26,65 @@ import tomllib
 from controlagent.errors import ControlAgentError
 
 RESPONSE_FORMATS = ("auto", "json_schema", "json_object", "grammar", "none")
+#: Largest settings file (config.toml, models.toml, a recipe, a chat template) read.
+MAX_SETTINGS_BYTES = 1 << 20
+#: Range of ``adapter_scale``: llama.cpp aborts on non-finite scales and huge ones.
+MIN_ADAPTER_SCALE, MAX_ADAPTER_SCALE = 0.0, 4.0
+#: Longest ``timeout_s`` of one HTTP attempt (one day).
+MAX_TIMEOUT_S = 86_400.0
 
 
 class ConfigError(ControlAgentError):
     """The config file or a backend option is invalid."""
+
+
+def read_settings_text(path: str | Path, what: str, error: type[Exception] | None = None,
+                       limit: int = MAX_SETTINGS_BYTES) -> str:
+    """The UTF-8 text of a small settings file, refusing anything that is not a regular file.
+
+    A FIFO, a device (``/dev/zero``) or a directory is refused before it is read (opened
+    non-blocking, so a FIFO with no writer cannot hang the call), and so is a file larger
+    than `limit` bytes or one that is not UTF-8. Errors are raised as `error` (default
+    :class:`ConfigError`) with a one-line message naming `what` and the path.
+    """
+    error = error or ConfigError
+    file = Path(path)
+    try:
+        fd = os.open(file, os.O_RDONLY | os.O_NONBLOCK | getattr(os, "O_CLOEXEC", 0))
+    except OSError as exc:
+        raise error(f"cannot read {what} {file}: {exc.strerror or exc}") from None
+    try:
+        info = os.fstat(fd)
+        if not stat.S_ISREG(info.st_mode):
+            raise error(f"{what} {file} is not a regular file")
+        if info.st_size > limit:
+            raise error(f"{what} {file} has {info.st_size} bytes, more than the {limit} limit")
+        with os.fdopen(fd, "rb", closefd=False) as handle:
+            data = handle.read(limit + 1)
+    except OSError as exc:
+        raise error(f"cannot read {what} {file}: {exc.strerror or exc}") from None
+    finally:
+        os.close(fd)
+    if len(data) > limit:
+        raise error(f"{what} {file} has more than {limit} bytes")
+    try:
+        return data.decode("utf-8")
+    except UnicodeDecodeError as exc:
+        raise error(f"{what} {file} is not UTF-8 text (byte {exc.start})") from None
+
+
+def check_adapter_scale(scale: object) -> float:
+    """`scale` as a float within [MIN_ADAPTER_SCALE, MAX_ADAPTER_SCALE]; ConfigError otherwise."""
+    if isinstance(scale, bool) or not isinstance(scale, (int, float)) and not hasattr(scale, "__float__"):
+        raise ConfigError(f"adapter_scale must be a number, got {type(scale).__name__}")
+    try:
+        value = float(scale)  # type: ignore[arg-type]
+    except (TypeError, ValueError, OverflowError):
+        raise ConfigError("adapter_scale must be a finite number") from None
+    if not (math.isfinite(value) and MIN_ADAPTER_SCALE <= value <= MAX_ADAPTER_SCALE):
+        raise ConfigError(f"adapter_scale must be a finite number within [{MIN_ADAPTER_SCALE:g}, "
+                          f"{MAX_ADAPTER_SCALE:g}], got {value!r}")
+    return value
 
 
 def config_dir() -> Path:
@@ -138,9 +195,10 @@ def load_config(path: str | Path | None = None) -> LLMConfig:
         if explicit:
             raise ConfigError(f"config file {file} does not exist")
         return LLMConfig()
+    text = read_settings_text(file, "config file")
     try:
-        data = tomllib.loads(file.read_text(encoding="utf-8"))
-    except (OSError, tomllib.TOMLDecodeError) as exc:
+        data = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as exc:
         raise ConfigError(f"cannot read config file {file}: {exc}") from None
     table = data.get("llm", {})
     if not isinstance(table, dict):
@@ -164,8 +222,13 @@ def _checked(config: LLMConfig) -> LLMConfig:
         raise ConfigError(f"n_ctx must be at least 256, got {config.n_ctx}")
     if config.n_threads is not None and config.n_threads < 1:
         raise ConfigError(f"n_threads must be positive, got {config.n_threads}")
-    if config.retries < 0 or config.timeout_s <= 0 or config.max_tokens < 1:
-        raise ConfigError("retries must be >= 0, timeout_s > 0 and max_tokens >= 1")
+    if config.retries < 0 or config.max_tokens < 1:
+        raise ConfigError("retries must be >= 0 and max_tokens >= 1")
+    if not (isinstance(config.timeout_s, (int, float)) and math.isfinite(config.timeout_s)
+            and 0 < config.timeout_s <= MAX_TIMEOUT_S):
+        raise ConfigError(f"timeout_s must be a number of seconds within (0, {MAX_TIMEOUT_S:g}], "
+                          f"got {config.timeout_s!r}")
+    check_adapter_scale(config.adapter_scale)
     if config.api_key_env is not None and not config.api_key_env.replace("_", "").isalnum():
         raise ConfigError("api_key_env must be the NAME of an environment variable (letters, digits, _)")
     return config

@@ -27,8 +27,9 @@ from typing import Any
 
 import tomllib
 
-from controlagent.config import cache_dir, config_dir
+from controlagent.config import cache_dir, config_dir, read_settings_text
 from controlagent.errors import ControlAgentError
+from controlagent.gguf_header import GGUFError, describe
 
 SHIPPED_REGISTRY = "registry.toml"
 USER_REGISTRY = "models.toml"
@@ -119,10 +120,7 @@ def load_registry(user_file: str | Path | None = None) -> Registry:
     default_adapter = _default_adapter(shipped_text, "shipped registry")
     paper_adapter = _default_adapter(shipped_text, "shipped registry", key="paper_adapter")
     if user_path.exists():
-        try:
-            text = user_path.read_text("utf-8")
-        except OSError as exc:
-            raise ModelError(f"cannot read user registry {user_path}: {exc}") from None
+        text = read_settings_text(user_path, "user registry", ModelError)
         user_entries, user_default = _parse_registry(text, str(user_path), origin="user")
         entries.update(user_entries)
         default = user_default or default
@@ -166,7 +164,12 @@ def _parse_registry(text: str, where: str, *, origin: str) -> tuple[dict[str, Mo
     except tomllib.TOMLDecodeError as exc:
         raise ModelError(f"{where}: invalid TOML: {exc}") from None
     entries = {}
-    for name, table in data.get("models", {}).items():
+    tables = data.get("models", {})
+    if not isinstance(tables, dict):
+        raise ModelError(f"{where}: models must be a table of [models.NAME] tables")
+    for name, table in tables.items():
+        if not isinstance(table, dict):
+            raise ModelError(f"{where}: models.{name} must be a table")
         entries[name] = _entry(name, table, f"{where}: [models.{name}]", origin)
     default = data.get("default")
     if default is not None and not isinstance(default, str):
@@ -183,6 +186,17 @@ def _entry(name: str, table: dict[str, Any], where: str, origin: str) -> ModelEn
     missing = [key for key in ("kind", "file", "source", "sha256", "size") if key not in table]
     if missing:
         raise ModelError(f"{where}: missing field(s) {', '.join(missing)}")
+    for key, value in table.items():
+        kind = _FIELD_TYPES.get(key, "text")
+        ok = (isinstance(value, str) if kind == "text" else
+              isinstance(value, int) and not isinstance(value, bool) if kind == "count" else
+              isinstance(value, list) and all(isinstance(item, str) for item in value))
+        if not ok:
+            what = {"text": "a string", "count": "a whole number", "list": "a list of strings"}[kind]
+            raise ModelError(f"{where}: {key} must be {what}, not {type(value).__name__}")
+    if table.get("context_length") is not None and table["context_length"] < 1:
+        raise ModelError(f"{where}: context_length must be positive")
+    _check_locations(table, where)
     if not isinstance(table["size"], int) or table["size"] < 0:
         raise ModelError(f"{where}: size must be a byte count")
     if table["kind"] not in KINDS:
@@ -199,6 +213,59 @@ def _entry(name: str, table: dict[str, Any], where: str, origin: str) -> ModelEn
     return ModelEntry(name=name, origin=origin, **values)
 
 
+#: The type of each registry field that is not a string.
+_FIELD_TYPES = {"size": "count", "context_length": "count", "stop": "list", "parts": "list"}
+
+
+def _relative_inside(text: str) -> bool:
+    """Whether `text` is a relative path that stays inside the folder it is joined to."""
+    if not text or "\x00" in text:
+        return False
+    path = Path(text)
+    return not path.is_absolute() and ".." not in path.parts and not text.startswith("~")
+
+
+def _check_locations(table: dict[str, Any], where: str) -> None:
+    """Refuse file names and package locators of an entry that point outside their folders."""
+    source_kind, _, rest = table["source"].partition(":")
+    if source_kind == "chunks" and not (_relative_inside(table["file"]) and len(Path(table["file"]).parts) == 1):
+        raise ModelError(f"{where}: file {table['file']!r} of a chunks: source must be a plain file name; it is "
+                         "assembled into the cache folder and nowhere else")
+    locators = [rest] if source_kind == "package" else []
+    locators += [part.removeprefix("package:") for part in table.get("parts", ())]
+    if table.get("licence_file"):
+        locators.append(table["licence_file"].removeprefix("package:"))
+    for locator in locators:
+        module, _, relative = locator.partition("/")
+        if not module or not _relative_inside(relative):
+            raise ModelError(f"{where}: {locator!r} must be PACKAGE/RELATIVE/PATH inside the package")
+    for part in table.get("parts", ()):
+        if not part.startswith("package:"):
+            raise ModelError(f"{where}: part {part!r} must be a package: location")
+    template = table.get("chat_template")
+    if template not in (None, "gguf") and not Path(template).expanduser().is_absolute() \
+            and not _relative_inside(template):
+        raise ModelError(f"{where}: chat_template {template!r} must be a shipped file name or an absolute path")
+
+
+def _inside(path: Path, folder: Path) -> bool:
+    """Whether `path`, with every symlink resolved, lies inside `folder`."""
+    try:
+        return path.resolve().is_relative_to(folder.resolve())
+    except (OSError, RuntimeError):
+        return False
+
+
+def cache_model_path(entry: ModelEntry) -> Path:
+    """Where a chunked model is assembled: ``models/FILE`` in the cache folder, checked to stay there."""
+    folder = cache_dir() / "models"
+    target = folder / entry.file
+    if not _relative_inside(entry.file) or len(Path(entry.file).parts) != 1 or not _inside(target, folder):
+        raise ModelError(f"model {entry.name!r}: its file {entry.file!r} would be outside the cache folder "
+                         f"{folder}; refusing to use it")
+    return target
+
+
 def package_file(locator: str) -> Path | None:
     """Path of ``MODULE/relative/path`` inside an installed package, or None if not installed.
 
@@ -212,7 +279,10 @@ def package_file(locator: str) -> Path | None:
         return None
     if spec is None or not spec.submodule_search_locations:
         return None
-    return Path(next(iter(spec.submodule_search_locations))) / relative
+    folder = Path(next(iter(spec.submodule_search_locations)))
+    if not _relative_inside(relative) or not _inside(folder / relative, folder):
+        raise ModelError(f"{locator!r} points outside its package folder {folder}")
+    return folder / relative
 
 
 def locate(entry: ModelEntry) -> Path | None:
@@ -221,7 +291,7 @@ def locate(entry: ModelEntry) -> Path | None:
     if kind == "package":
         return package_file(rest)
     if kind == "chunks":
-        return cache_dir() / "models" / entry.file
+        return cache_model_path(entry)
     return Path(rest).expanduser()
 
 
@@ -233,7 +303,10 @@ def status(entry: ModelEntry) -> str:
     ``assemble`` (chunks installed, assembled on first use), ``missing`` (file or
     package absent) or ``changed`` (size differs from the registry).
     """
-    path = locate(entry)
+    try:
+        path = locate(entry)
+    except ModelError:
+        return "refused"
     if path is not None and path.is_file():
         if path.stat().st_size != entry.size:
             return "changed"
@@ -388,13 +461,16 @@ def _update_record(key: str, value: dict[str, Any] | None) -> None:
 
 def _assembled(entry: ModelEntry, *, force: bool) -> Path:
     """The verified cache copy of a chunked model, rebuilt from its chunks when absent or damaged."""
-    target = cache_dir() / "models" / entry.file
+    target = cache_model_path(entry)
     if target.is_file():
         try:
             verify_file(target, entry.sha256, entry.size, label=entry.name, force=force)
             return target
         except ModelError as exc:
             logger.warning("%s; rebuilding it from the chunk packages", exc)
+            if target.is_symlink() or not _inside(target, cache_dir()):  # never delete outside the cache
+                raise ModelError(f"model {entry.name!r}: {target} is not a file of the cache folder; "
+                                 "refusing to replace it") from None
             target.unlink()
     return _assemble(entry)
 
@@ -405,7 +481,7 @@ def _assemble(entry: ModelEntry) -> Path:
     if any(source is None or not source.is_file() for source in sources):
         hint = entry.install or f"install the package providing {entry.source.partition(':')[2]}"
         raise ModelError(f"model {entry.name!r} is not installed: its chunk packages are missing ({hint})")
-    target = cache_dir() / "models" / entry.file
+    target = cache_model_path(entry)
     target.parent.mkdir(parents=True, exist_ok=True)
     temporary = target.with_name(f"{target.name}.{os.getpid()}.partial")
     digest = hashlib.sha256()
@@ -473,13 +549,51 @@ def chat_template_text(entry: ModelEntry) -> str | None:
     candidate = Path(entry.chat_template).expanduser()
     if not candidate.is_absolute():
         shipped = importlib.resources.files("controlagent.registry").joinpath(entry.chat_template)
-        if not shipped.is_file():
+        if not _relative_inside(entry.chat_template) or not shipped.is_file():
             raise ModelError(f"model {entry.name!r}: chat template {entry.chat_template!r} is not shipped")
         return shipped.read_text("utf-8")
+    return read_settings_text(candidate, f"chat template of model {entry.name!r}", ModelError)
+
+
+_described: dict[tuple[Any, ...], tuple[str, str | None]] = {}
+
+
+def gguf_kind(path: Path) -> tuple[str, str | None]:
+    """``(kind, architecture)`` from the GGUF metadata of `path` (see :func:`controlagent.gguf_header.describe`)."""
     try:
-        return candidate.read_text("utf-8")
+        key = _identity(path)
+        if key not in _described:
+            _described[key] = describe(path)
+        return _described[key]
+    except GGUFError as exc:
+        raise ModelError(str(exc)) from None
     except OSError as exc:
-        raise ModelError(f"model {entry.name!r}: cannot read chat template {candidate}: {exc}") from None
+        raise ModelError(f"cannot read {path}: {exc.strerror or exc}") from None
+
+
+def check_model_file(model: ResolvedModel) -> None:
+    """Refuse a LoRA adapter given where a full model belongs, from its GGUF metadata."""
+    if gguf_kind(model.path)[0] == "adapter":
+        raise ModelError(f"{model.name!r} ({model.path}) is a LoRA adapter, not a model; pass it as the adapter "
+                         "of its base model")
+
+
+def check_adapter_file(adapter: ResolvedModel, base: ResolvedModel | None) -> None:
+    """Refuse an adapter file that is not a LoRA GGUF for `base`, before llama.cpp loads it.
+
+    The GGUF metadata must say ``general.type = "adapter"`` (``adapter.type = "lora"``), and
+    its ``general.architecture`` must be the base model's.
+    """
+    kind, architecture = gguf_kind(adapter.path)
+    if kind != "adapter":
+        raise ModelError(f"{adapter.name!r} ({adapter.path}) is a full model, not a LoRA adapter "
+                         "(its GGUF metadata has no adapter type)")
+    if base is None:
+        return
+    base_architecture = gguf_kind(base.path)[1]
+    if architecture and base_architecture and architecture != base_architecture:
+        raise ModelError(f"adapter {adapter.name!r} is for a {architecture!r} model, but {base.name!r} is a "
+                         f"{base_architecture!r} model")
 
 
 def _check_gguf(path: Path) -> None:
@@ -526,12 +640,24 @@ def add_model(
     if not file.is_file():
         raise ModelError(f"no such file: {file}")
     _check_gguf(file)
-    if adapter_for is not None and registry.get(adapter_for).kind != "model":
-        raise ModelError(f"{adapter_for!r} is an adapter, not a base model")
+    kind, architecture = gguf_kind(file)
+    if adapter_for is not None:
+        base = registry.get(adapter_for)
+        if base.kind != "model":
+            raise ModelError(f"{adapter_for!r} is an adapter, not a base model")
+        if kind != "adapter":
+            raise ModelError(f"{file} is a full model, not a LoRA adapter (its GGUF metadata has no adapter type)")
+        located = locate(base)
+        base_architecture = gguf_kind(located)[1] if located is not None and located.is_file() else None
+        if architecture and base_architecture and architecture != base_architecture:
+            raise ModelError(f"{file} is an adapter for a {architecture!r} model, but {adapter_for!r} is a "
+                             f"{base_architecture!r} model")
+    elif kind == "adapter":
+        raise ModelError(f"{file} is a LoRA adapter; register it with --adapter-for BASE")
     template = None
     if chat_template is not None:
         template_file = Path(chat_template).expanduser()
-        if not template_file.is_file() or not template_file.read_text("utf-8").strip():
+        if not template_file.is_file() or not read_settings_text(template_file, "chat template", ModelError).strip():
             raise ModelError(f"chat template {template_file} is missing or empty")
         template = str(template_file.resolve())
     file = file.resolve()

@@ -10,7 +10,7 @@ from pathlib import Path
 
 import pytest
 import tomllib
-from llm_fixtures import GEMMA, SMOLLM2, isolated_home, needs_gemma, needs_llama_cpp, smollm2_file
+from llm_fixtures import GEMMA, SMOLLM2, isolated_home, needs_gemma, needs_llama_cpp, smollm2_file, write_gguf
 from typer.testing import CliRunner
 
 from controlagent import models
@@ -20,10 +20,9 @@ from controlagent.models import ModelError, add_model, dump_toml, ensure_file, l
 runner = CliRunner()
 
 
-def fake_gguf(path: Path, size: int = 4096) -> Path:
-    """A small file with the GGUF magic, enough for registry tests (never loaded)."""
-    path.write_bytes(b"GGUF" + os.urandom(size - 4))
-    return path
+def fake_gguf(path: Path, size: int = 4096, kind: str = "model") -> Path:
+    """A small file with a GGUF metadata header, enough for registry tests (never loaded)."""
+    return write_gguf(path, kind=kind, size=size)
 
 
 def needs_smollm2() -> Path:
@@ -97,7 +96,8 @@ def test_add_list_path_through_the_cli(isolated_home: Path) -> None:
     assert added.exit_code == 0, added.output
     assert "added model my-model" in added.output
     adapter = runner.invoke(
-        app, ["models", "add", "my-lora", str(fake_gguf(isolated_home / "l.gguf")), "--adapter-for", "my-model"]
+        app, ["models", "add", "my-lora", str(fake_gguf(isolated_home / "l.gguf", kind="adapter")), "--adapter-for",
+              "my-model"]
     )
     assert adapter.exit_code == 0, adapter.output
 

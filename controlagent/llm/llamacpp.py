@@ -23,7 +23,17 @@ from controlagent.llm.grammar import schema_to_gbnf
 from controlagent.llm.runtime import import_llama_cpp, model_loading, physical_cores
 from controlagent.llm.schema import JsonSchema
 from controlagent.llm.templates import ChatTemplate
-from controlagent.models import ModelError, Registry, ResolvedModel, chosen_adapter, load_registry, resolve_model
+from controlagent.config import check_adapter_scale
+from controlagent.models import (
+    ModelError,
+    Registry,
+    ResolvedModel,
+    check_adapter_file,
+    check_model_file,
+    chosen_adapter,
+    load_registry,
+    resolve_model,
+)
 
 
 @dataclass(frozen=True)
@@ -174,10 +184,12 @@ class LlamaCppBackend(ChatBackend):
         trace: TraceSink | None = None,
     ) -> None:
         super().__init__(defaults=defaults, trace=trace)
+        adapter_scale = check_adapter_scale(adapter_scale)
         registry = registry or load_registry()
         self.model = resolve_model(model, registry)
         if self.model.kind != "model":
             raise ModelError(f"{self.model.name!r} is a LoRA adapter; pass it as the adapter of its base model")
+        check_model_file(self.model)  # what the GGUF metadata says, before llama.cpp sees the file
         self.adapter = self._adapter(adapter, registry)
         if self.model.context_length:
             n_ctx = min(n_ctx, self.model.context_length)
@@ -203,6 +215,7 @@ class LlamaCppBackend(ChatBackend):
             raise ModelError(f"{resolved.name!r} is a model, not a LoRA adapter")
         if resolved.base and resolved.base != self.model.name:
             raise ModelError(f"adapter {resolved.name!r} is for {resolved.base!r}, not {self.model.name!r}")
+        check_adapter_file(resolved, self.model)
         return resolved
 
     def _loaded(self) -> _LoadedModel:

@@ -18,7 +18,14 @@ from __future__ import annotations
 import sys
 from pathlib import Path
 
-from controlagent.models import ModelError, ResolvedModel, load_registry, resolve_model
+from controlagent.models import (
+    ModelError,
+    ResolvedModel,
+    check_adapter_file,
+    check_model_file,
+    load_registry,
+    resolve_model,
+)
 
 #: The llama_cpp.server flags whose value controlagent resolves.
 MODEL, LORA = "--model", "--lora_path"
@@ -40,7 +47,9 @@ def _set(argv: list[str], index: int, flag: str, value: str) -> None:
 
 
 def _model(value: str) -> ResolvedModel:
-    return resolve_model(value)
+    model = resolve_model(value)
+    check_model_file(model)
+    return model
 
 
 def _adapter(value: str, model: ResolvedModel | None) -> Path:
@@ -54,6 +63,7 @@ def _adapter(value: str, model: ResolvedModel | None) -> Path:
             and resolved.base != model.name:
         raise ModelError(f"--lora_path {value!r} is an adapter for {resolved.base!r}, not for the model "
                          f"{model.name!r}")
+    check_adapter_file(resolved, model)
     return resolved.path
 
 

@@ -30,9 +30,15 @@ class ChatTemplate:
 
     def __init__(self, source: str, *, bos_token: str = "", eos_token: str = "") -> None:
         self.source = source
-        self._formatter = import_llama_cpp().llama_chat_format.Jinja2ChatFormatter(
-            source, eos_token=eos_token, bos_token=bos_token, add_generation_prompt=True
-        )
+        formatter = import_llama_cpp().llama_chat_format.Jinja2ChatFormatter
+        try:
+            self._formatter = formatter(
+                source, eos_token=eos_token, bos_token=bos_token, add_generation_prompt=True
+            )
+        except Exception as exc:  # noqa: BLE001 - jinja2's syntax and security errors have no common base here
+            line = getattr(exc, "lineno", None)
+            where = f" (line {line})" if isinstance(line, int) else ""
+            raise LLMError(f"the chat template is not valid Jinja{where}: {' '.join(str(exc).split())[:200]}") from None
 
     def render(self, messages: Sequence[Message]) -> str:
         """The prompt for `messages`, ending with the assistant's generation prefix.
