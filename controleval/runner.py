@@ -271,6 +271,22 @@ def build_manifest(config: RunConfig, task_set: TaskSet, selected: Mapping[str, 
     }
 
 
+def _redacted_manifest(manifest: dict[str, Any]) -> dict[str, Any]:
+    """`manifest` with URL credentials and secret query values masked in ``base_url`` and every argv."""
+    from controlagent.redact import redact_url, redact_urls
+
+    out = dict(manifest)
+    if isinstance(out.get("base_url"), str):
+        out["base_url"] = redact_url(out["base_url"])
+    commands = []
+    for entry in out.get("commands", []) or []:
+        if isinstance(entry, dict) and isinstance(entry.get("argv"), list):
+            entry = {**entry, "argv": [redact_urls(a) if isinstance(a, str) else a for a in entry["argv"]]}
+        commands.append(entry)
+    out["commands"] = commands
+    return out
+
+
 def _now() -> str:
     return _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds")
 
@@ -452,6 +468,7 @@ def run(
         manifest["commands"] = [*manifest.get("commands", []),
                                 {"argv": list(command) if command else None, "started": _now(), "trials": trials,
                                  "types": list(selected), "limit": limit, "workers": workers}]
+        manifest = _redacted_manifest(manifest)
         _write_json(run_dir / MANIFEST, manifest)
         if (run_dir / TRACES).exists() and not (run_dir / TRACES).is_dir():
             raise RunError(f"{run_dir / TRACES} is not a directory")

@@ -37,6 +37,7 @@ from controlagent.limits import MAX_ANSWER_CHARS, MAX_REPLY_BYTES, MAX_TOKENS_RE
 from controlagent.llm.base import ChatBackend, ChatDefaults, ChatRequest, Completion, TraceSink
 from controlagent.llm.errors import BackendError
 from controlagent.llm.grammar import schema_to_gbnf
+from controlagent.redact import redact_url
 
 logger = logging.getLogger("controlagent.llm.http")
 
@@ -190,10 +191,7 @@ class OpenAIHttpBackend(ChatBackend):
     def _headers(self) -> dict[str, str]:
         headers = {"Content-Type": "application/json", "Accept": "application/json"}
         if self.api_key_env:
-            key = os.environ.get(self.api_key_env)
-            if not key:
-                raise BackendError(f"environment variable {self.api_key_env} (api_key_env) is not set or empty")
-            headers["Authorization"] = f"Bearer {key}"
+            headers["Authorization"] = f"Bearer {api_key(self.api_key_env)}"
         return headers
 
     def _post(self, body: dict[str, Any]) -> dict[str, Any] | _HttpFailure:
@@ -328,9 +326,11 @@ class OpenAIHttpBackend(ChatBackend):
         return value
 
     def _redact(self, text: str) -> str:
-        """`text` with the API key (if any is set) masked."""
-        key = os.environ.get(self.api_key_env, "") if self.api_key_env else ""
-        return text.replace(key, MASK) if len(key) >= 4 else text
+        """`text` with the API key (if any is set, as set and as sent) masked."""
+        raw = os.environ.get(self.api_key_env, "") if self.api_key_env else ""
+        for key in sorted({raw, raw.strip()}, key=len, reverse=True):
+            text = text.replace(key, MASK) if len(key) >= 4 else text
+        return text
 
 
 class _Deadline:
@@ -425,10 +425,29 @@ def _error_text(body: bytes) -> str:
     return (str(raw).strip() or "no message")[:300]
 
 
+def api_key(variable: str) -> str:
+    """The API key held by the environment variable `variable`, fit to go in a header.
+
+    Whitespace around it (a trailing newline from ``$(cat keyfile)``) is stripped; a key
+    with whitespace or control characters inside, or characters outside printable ASCII,
+    is refused. No message ever contains the key or any part of it.
+    """
+    key = os.environ.get(variable, "").strip()
+    if not key:
+        raise BackendError(f"environment variable {variable} (api_key_env) is not set or empty")
+    if not all("!" <= ch <= "~" for ch in key):
+        raise BackendError(f"the API key in {variable} has whitespace, control or non-ASCII characters inside; "
+                           "an HTTP header cannot carry it (the key is not shown)")
+    return key
+
+
 def check_base_url(base_url: str | None) -> None:
     """Refuse a base URL that is absent or not a plain http(s) URL with a host (ConfigError)."""
     if not base_url:
         raise ConfigError("the openai backend needs a base URL (--base-url or base_url in the config file)")
+    if not isinstance(base_url, str) or not all(" " < ch < "\x7f" for ch in base_url):
+        raise ConfigError("base_url must be an http(s) URL like http://127.0.0.1:8080/v1 without spaces, control or "
+                          f"non-ASCII characters; got {redact_url(str(base_url))!r}")
     try:
         parsed = urllib.parse.urlsplit(base_url)
         ok = parsed.scheme in ("http", "https") and bool(parsed.hostname)
@@ -452,13 +471,8 @@ def _retry_after(value: str | None) -> float | None:
 
 
 def _safe_url(url: str) -> str:
-    """`url` without any ``user:password@`` part."""
-    parts = urllib.parse.urlsplit(url)
-    if parts.username is None and parts.password is None:
-        return url
-    host = parts.hostname or ""
-    netloc = host + (f":{parts.port}" if parts.port else "")
-    return urllib.parse.urlunsplit((parts.scheme, netloc, parts.path, parts.query, parts.fragment))
+    """`url` with its user-info and secret-looking query values masked (:func:`controlagent.redact.redact_url`)."""
+    return redact_url(url)
 
 
 def from_config(config: Any, trace: TraceSink | None = None) -> OpenAIHttpBackend:
