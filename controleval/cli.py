@@ -26,8 +26,17 @@ def _fail(message: str, code: int = 2) -> None:
     raise typer.Exit(code)
 
 
-def _types(text: Optional[str]) -> Optional[list[str]]:
-    return [t.strip() for t in text.split(",") if t.strip()] if text else None
+def parse_types(text: Optional[str]) -> Optional[list[str]]:
+    """The task types of ``--types a,b``; None when the flag is absent. An empty list or name is refused."""
+    if text is None:
+        return None
+    names = [t.strip() for t in text.split(",")]
+    if not any(names) or not all(names):
+        _fail(f"--types must name task types separated by commas, got {text!r}")
+    return names
+
+
+_types = parse_types
 
 
 def _local_llm(method: str, backend: str | None) -> bool:

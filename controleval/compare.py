@@ -213,8 +213,12 @@ def plot_asr(runs: Sequence[RunData], path: Path) -> Path:
     ax.grid(axis="y", alpha=0.3)
     ax.legend(fontsize=8, loc="upper left", bbox_to_anchor=(1.0, 1.0))
     ax.set_title("ControlEval ASR per task type")
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
+    from controlagent.outputs import save_figure
+
+    try:
+        save_figure(fig, path, dpi=110)
+    finally:
+        plt.close(fig)
     return path
 
 
@@ -222,10 +226,14 @@ def write_comparison(run_dirs: Sequence[str | Path], out: str | Path | None = No
                      paper: Sequence[str] = ()) -> Comparison:
     """Write the markdown (default ``compare.md`` in the first run) and ``<stem>.png`` beside it."""
     runs = [load_run(p) for p in run_dirs]
+    from controlagent.outputs import check_out_file, prepare_dir, write_text
+
     out = Path(out) if out is not None else runs[0].path / "compare.md"
-    out.parent.mkdir(parents=True, exist_ok=True)
+    prepare_dir(out.parent)
+    check_out_file(out)  # a FIFO, a device (/dev/null) or a directory is refused before anything is written
+    check_out_file(out.with_suffix(".png"))
     warnings = differences(runs)
     chart = plot_asr(runs, out.with_suffix(".png"))
     text = render(runs, paper, chart, warnings)
-    out.write_text(text, encoding="utf-8")
+    write_text(out, text)
     return Comparison(text, out, chart, warnings)

@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import math
 import os
 import time
 from dataclasses import dataclass, field
@@ -138,7 +139,8 @@ class RunConfig:
         if own:
             raise MethodError(f"{self.backend} is a method of its own: use --method {own[0]}, without --backend")
         if not method.llm:
-            given = [f"--{k.replace('_', '-')}" for k in ("backend", "model", "adapter", "base_url", "api_key_env")
+            given = [f"--{k.replace('_', '-')}" for k in ("backend", "model", "adapter", "base_url", "api_key_env",
+                                                          "temperature", "max_tokens")
                      if getattr(self, k) is not None]
             if given:
                 raise MethodError(f"method {method.name!r} uses no language model; drop {', '.join(given)}")
@@ -181,8 +183,71 @@ class Row:
 
     @classmethod
     def from_json(cls, data: dict[str, Any]) -> "Row":
+        """A row from its JSON object, every field's type and range checked (ValueError names the field).
+
+        ``results.jsonl`` is data from outside: a ``"success": "false"`` string, a NaN
+        seconds count or a null key must be refused, not counted.
+        """
+        if not isinstance(data, dict):
+            raise ValueError(f"a row must be a JSON object, not {type(data).__name__}")
         names = {f.name for f in dataclasses.fields(cls)}
-        return cls(**{k: v for k, v in data.items() if k in names})
+        values = {k: v for k, v in data.items() if k in names}
+        _check_row(values)
+        return cls(**values)
+
+
+#: Largest token count and seconds a stored row may report.
+_MAX_ROW_NUMBER = 2.0 ** 53
+
+
+def _is_int(value: Any) -> bool:
+    return isinstance(value, int) and not isinstance(value, bool)
+
+
+def _is_number(value: Any) -> bool:
+    return isinstance(value, (int, float)) and not isinstance(value, bool) and math.isfinite(value)
+
+
+def _check_row(values: dict[str, Any]) -> None:
+    """Refuse a stored row with a missing or mistyped field (ValueError naming the field)."""
+    def bad(name: str, what: str) -> None:
+        raise ValueError(f"field {name!r} must be {what}, got {json.dumps(values.get(name))[:60]}")
+
+    for name in ("type", "id", "trial", "method", "agent", "success", "success_gm", "iterations", "parameters",
+                 "controller", "metrics", "verdicts", "reason"):
+        if name not in values:
+            raise ValueError(f"field {name!r} is missing")
+    for name in ("type", "method", "reason", "protocol"):
+        if name in values and not isinstance(values[name], str):
+            bad(name, "a string")
+    if not values["type"]:
+        bad("type", "a task type")
+    for name, low, high in (("id", -2**53, 2**53), ("trial", 0, 2**31), ("agent", 0, 6),
+                            ("iterations", 0, MAX_ITERATIONS)):
+        if not (_is_int(values[name]) and low <= values[name] <= high):
+            bad(name, f"a whole number within [{low}, {high}]")
+    for name in ("success", "success_gm"):
+        if not isinstance(values[name], bool):
+            bad(name, "true or false")
+    if "seconds" in values and not (_is_number(values["seconds"]) and 0 <= values["seconds"] <= _MAX_ROW_NUMBER):
+        bad("seconds", "a finite number of seconds, at least 0")
+    if "tokens" in values:
+        tokens = values["tokens"]
+        if not (isinstance(tokens, dict) and all(isinstance(k, str) and _is_int(v) and 0 <= v <= _MAX_ROW_NUMBER
+                                                 for k, v in tokens.items())):
+            bad("tokens", "an object of whole token counts")
+    parameters = values["parameters"]
+    if parameters is not None and not (isinstance(parameters, dict) and all(
+            isinstance(k, str) and _is_number(v) for k, v in parameters.items())):
+        bad("parameters", "null or an object of finite numbers")
+    controller = values["controller"]
+    if controller is not None and not (isinstance(controller, dict) and all(
+            isinstance(controller.get(k), list) and all(_is_number(c) for c in controller[k])
+            for k in ("num", "den"))):
+        bad("controller", "null or {num: [...], den: [...]} of finite numbers")
+    for name in ("metrics", "verdicts"):
+        if values[name] is not None and not isinstance(values[name], dict):
+            bad(name, "null or an object")
 
 
 def trial_seed(seed: int, trial: int) -> int:

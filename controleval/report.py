@@ -14,6 +14,7 @@ since an assisted score is not the paper's experiment.
 from __future__ import annotations
 
 import datetime as _dt
+import math
 import re
 from dataclasses import dataclass
 from pathlib import Path
@@ -118,7 +119,8 @@ def load_run(path: str | Path) -> RunData:
 
 
 def _cell(v: float | None, digits: int = 1) -> str:
-    return "-" if v is None else f"{v:.{digits}f}"
+    """A table cell: ``-`` for a value that is missing or not finite (reports never print nan/inf)."""
+    return "-" if v is None or not math.isfinite(v) else f"{v:.{digits}f}"
 
 
 def _table(first: str, rows: Sequence[tuple[str, Sequence[str]]]) -> str:
