@@ -18,6 +18,7 @@ from typing import Any
 from controlagent.agents.loop import DesignResult, LoopOptions, check_protocol
 from controlagent.agents.router import Route
 from controlagent.analysis import Performance
+from controlagent.arguments import design_arguments, requirement_arguments
 from controlagent.errors import RequirementsError
 from controlagent.loopshape import Controller, as_controller
 from controlagent.plant import Plant, as_plant
@@ -32,6 +33,7 @@ def requirements(pm: float, ts: tuple[float, float] | str, sse: float | None = N
     >>> requirements(60, "0.5:3").describe()
     'closed-loop stable, phase margin >= 60 deg, settling time (2%) between 0.5 s and 3 s'
     """
+    pm, ts, sse, gm, overshoot = requirement_arguments(pm, ts, sse, gm, overshoot)
     if isinstance(ts, str):
         lo, hi = parse_ts_window(ts)
     else:
@@ -260,6 +262,14 @@ def design(
     from controlagent.plant import AGENT_CLASSES
     from controlagent.trace import TraceWriter
 
+    args = design_arguments(dict(pm=pm, ts=ts, sse=sse, gm=gm, overshoot=overshoot, protocol=protocol, backend=backend,
+                                 model=model, adapter=adapter, max_iter=max_iter, delay=delay, base_url=base_url,
+                                 api_key_env=api_key_env, seed=seed, temperature=temperature, compact=compact,
+                                 trust_router=trust_router))
+    pm, ts, sse, gm, overshoot, backend, model, adapter = (args[k] for k in (
+        "pm", "ts", "sse", "gm", "overshoot", "backend", "model", "adapter"))
+    max_iter, delay, base_url, api_key_env, seed, temperature = (args[k] for k in (
+        "max_iter", "delay", "base_url", "api_key_env", "seed", "temperature"))
     g = as_plant(plant, delay=delay)
     req = requirements(pm, ts, sse, gm, overshoot)
     check_protocol(protocol)

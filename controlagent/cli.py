@@ -7,7 +7,9 @@ so `controlagent --help` starts fast.
 from __future__ import annotations
 
 import json
+import os
 import re
+import sys
 from pathlib import Path
 from typing import Annotated, Optional
 
@@ -58,6 +60,8 @@ def parse_coeffs(text: str, name: str) -> list[float]:
     body = text.strip().strip("[]")
     parts = [p for p in re.split(r"[,\s;]+", body) if p]
     try:
+        if any("_" in p for p in parts):
+            raise ValueError(text)
         return [float(p) for p in parts]
     except ValueError:
         fail(f"{name} must be a list of numbers like 1,2,3; got {text!r}")
@@ -189,9 +193,44 @@ def design(
     raise typer.Exit(0 if d.success else 1)
 
 
+#: Widest terminal the help text is laid out for (a huge COLUMNS made the help renderer hang).
+MAX_COLUMNS = 500
+
+
+def clamp_columns(environ: dict[str, str] | None = None) -> None:
+    """Bound ``COLUMNS`` (and ``LINES``) to what a terminal can be, before the help renderer reads them."""
+    env = os.environ if environ is None else environ
+    for name, high in (("COLUMNS", MAX_COLUMNS), ("LINES", 10_000)):
+        text = env.get(name)
+        if text is None:
+            continue
+        try:
+            value = int(text.strip())
+        except ValueError:
+            del env[name]
+            continue
+        env[name] = str(min(max(value, 20), high))
+
+
 def main() -> None:
-    """Console-script entry point."""
-    app()
+    """Console-script entry point (a full or closed stdout, e.g. ``> /dev/full``, exits 2 without a traceback)."""
+    clamp_columns()
+    try:
+        try:
+            app()
+        finally:
+            sys.stdout.flush()
+    except OSError as exc:
+        try:  # later flushes at shutdown must not fail again
+            devnull = os.open(os.devnull, os.O_WRONLY)
+            os.dup2(devnull, sys.stdout.fileno())
+        except (OSError, ValueError):
+            pass
+        try:
+            print(f"error: cannot write the output: {exc.strerror or exc}", file=sys.stderr)
+        except (OSError, ValueError):
+            pass
+        raise SystemExit(2) from None
 
 
 if __name__ == "__main__":

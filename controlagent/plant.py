@@ -48,11 +48,15 @@ def _check_coeffs(name: str, values: Iterable[Any]) -> np.ndarray:
     """Turn a list of numbers into a float array, rejecting non-numbers and NaN/inf."""
     out = []
     for i, v in enumerate(values):
-        if isinstance(v, bool) or not isinstance(v, (int, float, np.integer, np.floating)):
-            raise PlantError(f"coefficient {name}[{i}] = {v!r} is not a number")
-        if not math.isfinite(float(v)):
-            raise PlantError(f"coefficient {name}[{i}] = {float(v)} is not finite")
-        out.append(float(v))
+        if isinstance(v, (bool, np.bool_)) or not isinstance(v, (int, float, np.integer, np.floating)):
+            raise PlantError(f"coefficient {name}[{i}] = {str(v)[:40]!r} is not a number")
+        try:
+            value = float(v)
+        except OverflowError:
+            raise PlantError(f"coefficient {name}[{i}] is too large to be a float") from None
+        if not math.isfinite(value):
+            raise PlantError(f"coefficient {name}[{i}] = {value} is not finite")
+        out.append(value)
     if not out:
         raise PlantError(f"{name} has no coefficients")
     return np.asarray(out, dtype=float)
@@ -152,6 +156,29 @@ class Plant(Rational):
     den: tuple[float, ...]
     delay: float = 0.0
 
+    def __post_init__(self) -> None:
+        """Check the invariants :meth:`from_coeffs` establishes, for a Plant built directly."""
+        for name in ("num", "den"):
+            values = getattr(self, name)
+            if not isinstance(values, tuple) or not values:
+                raise PlantError(f"Plant.{name} must be a non-empty tuple of numbers; use Plant.from_coeffs")
+            for i, v in enumerate(values):
+                if isinstance(v, bool) or not isinstance(v, float) or not math.isfinite(v):
+                    raise PlantError(f"Plant.{name}[{i}] = {v!r} is not a finite float; use Plant.from_coeffs")
+        if len(self.den) < 2 or self.den[0] != 1.0:
+            raise PlantError("Plant.den must be monic with degree at least 1; use Plant.from_coeffs")
+        if len(self.num) > len(self.den) or self.num[0] == 0.0 and len(self.num) > 1:
+            raise PlantError(f"improper or untrimmed plant: numerator {self.num} over denominator {self.den}; "
+                             "use Plant.from_coeffs")
+        if all(v == 0.0 for v in self.num):
+            raise PlantError("the numerator is zero: the plant has no input-output path")
+        if len(self.den) - 1 > MAX_DEGREE:
+            raise PlantError(f"denominator degree {len(self.den) - 1} is above the limit of {MAX_DEGREE}")
+        check_magnitudes(np.asarray(self.num), np.asarray(self.den), PlantError)
+        if isinstance(self.delay, bool) or not isinstance(self.delay, (int, float)) \
+                or not (math.isfinite(self.delay) and 0 <= self.delay <= MAX_DELAY):
+            raise PlantError(f"Plant.delay = {self.delay!r} must be a number of seconds within [0, {MAX_DELAY:g}]")
+
     @classmethod
     def from_coeffs(cls, num: Sequence[float], den: Sequence[float], delay: float = 0.0) -> "Plant":
         """Validate coefficients, trim leading zeros and scale the denominator to monic."""
@@ -161,9 +188,12 @@ class Plant(Rational):
             raise PlantError("the denominator is zero")
         if not np.any(n):
             raise PlantError("the numerator is zero: the plant has no input-output path")
-        if isinstance(delay, bool) or not isinstance(delay, (int, float, np.integer, np.floating)):
-            raise PlantError(f"delay {delay!r} is not a number")
-        delay = float(delay)
+        if isinstance(delay, (bool, np.bool_)) or not isinstance(delay, (int, float, np.integer, np.floating)):
+            raise PlantError(f"delay {str(delay)[:40]!r} is not a number")
+        try:
+            delay = float(delay)
+        except OverflowError:
+            raise PlantError("the delay is too large to be a float") from None
         if not math.isfinite(delay):
             raise PlantError(f"delay {delay!r} is not finite")
         if delay < 0:
@@ -493,6 +523,8 @@ def _parse_list(text: str, name: str) -> list[float]:
     out = []
     for p in parts:
         try:
+            if "_" in p:
+                raise ValueError(p)
             out.append(float(p))
         except ValueError:
             raise PlantError(f"{name}: {p!r} is not a number") from None
@@ -516,6 +548,8 @@ def _parse_keyed(text: str) -> Plant:
         val = m.group("val")
         if key == "delay":
             try:
+                if "_" in val:
+                    raise ValueError(val)
                 fields[key] = float(val)
             except ValueError:
                 raise PlantError(f"delay: {val!r} is not a number at column {m.start('val') + 1}") from None
@@ -567,6 +601,8 @@ def parse_plant(text: str) -> Plant:
             obj = json.loads(stripped)
         except json.JSONDecodeError as exc:
             raise PlantError(f"invalid JSON plant: {exc.msg} at column {exc.colno}") from None
+        except ValueError as exc:  # an integer longer than Python's int-string limit (4,300 digits)
+            raise PlantError(f"invalid JSON plant: {' '.join(str(exc).split())[:120]}") from None
         except RecursionError:
             raise PlantError("invalid JSON plant: nested too deeply") from None
         return plant_from_mapping(obj)
@@ -592,6 +628,11 @@ def _denoised(coeffs: Any) -> list[float]:
     return [0.0 if abs(v) < 1e-12 * scale else float(v) for v in values]
 
 
+def _exact(coeffs: Any) -> list[float]:
+    """The coefficients of a transfer function the caller wrote, unchanged (their limits are checked later)."""
+    return [float(v) for v in np.asarray(coeffs, dtype=float)]
+
+
 def system_coeffs(obj: Any, what: str = "plant") -> tuple[Any, Any, float]:
     """``(num, den, delay)`` of a tuple or a SISO python-control / :mod:`scipy.signal` system.
 
@@ -612,8 +653,9 @@ def system_coeffs(obj: Any, what: str = "plant") -> tuple[Any, Any, float]:
             raise ValueError(f"the {what} is MIMO ({obj.noutputs} outputs, {obj.ninputs} inputs); give a SISO system")
         if obj.isdtime(strict=True):
             raise ValueError(f"the {what} is a discrete-time system (dt={obj.dt}); give a continuous-time one")
-        if not isinstance(obj, control.TransferFunction):
-            obj = control.tf(obj)
+        if isinstance(obj, control.TransferFunction):  # coefficients as given, every one kept
+            return _exact(obj.num[0][0]), _exact(obj.den[0][0]), 0.0
+        obj = control.tf(obj)  # a conversion: its round-off residue is not part of the system
         return _denoised(obj.num[0][0]), _denoised(obj.den[0][0]), 0.0
     signal = sys.modules.get("scipy.signal")
     if signal is not None and isinstance(obj, (signal.lti, signal.dlti)):
@@ -622,7 +664,8 @@ def system_coeffs(obj: Any, what: str = "plant") -> tuple[Any, Any, float]:
         tf = obj.to_tf()
         if np.ndim(tf.num) != 1 or np.ndim(tf.den) != 1:
             raise ValueError(f"the {what} has several outputs or inputs; give a SISO system")
-        return _denoised(tf.num), _denoised(tf.den), 0.0
+        clean = _exact if isinstance(obj, signal.TransferFunction) else _denoised
+        return clean(tf.num), clean(tf.den), 0.0
     raise TypeError(f"cannot make a {what} from an object of type {type(obj).__name__!r}: give text like '1/(s+1)', (num, den), "
                     "(num, den, delay), a python-control TransferFunction or a scipy.signal lti")
 

@@ -107,10 +107,21 @@ def parse_ts_window(text: str) -> tuple[float, float]:
     if len(parts) != 2:
         raise RequirementsError(f"settling-time window {text!r} must look like MIN:MAX, e.g. 0.5:3")
     try:
-        lo, hi = float(parts[0]), float(parts[1])
+        lo, hi = strict_float(parts[0]), strict_float(parts[1])
     except ValueError:
         raise RequirementsError(f"settling-time window {text!r} must hold two numbers") from None
     return lo, hi
+
+
+def strict_float(text: str) -> float:
+    """``float(text)`` without Python's extras: ``0_5`` (digit grouping) is refused, not read as 5.
+
+    >>> strict_float(" 2.5e-1 ")
+    0.25
+    """
+    if "_" in text:
+        raise ValueError(f"{text!r} is not a number")
+    return float(text)
 
 
 @dataclass(frozen=True)
