@@ -11,7 +11,8 @@ Every command is wrapped in :func:`cli_command`: whatever goes wrong ends in one
 2     bad input, a broken environment (unwritable output, corrupt run directory, a
       model file that fails its check, a server that stops answering) or an internal
       error
-130   interrupted (Ctrl-C)
+130   interrupted (Ctrl-C; SIGTERM to ``finetune train``, which saves a checkpoint first)
+143   ended by SIGTERM (128 + 15; no handler: outputs are whole lines or renamed into place)
 ====  ==============================================================================
 """
 

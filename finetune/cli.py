@@ -48,7 +48,9 @@ def teacher_command(
         _fail(ValueError(f"--seeds must be comma-separated integers, got {seeds!r}"))
         return
     try:
-        chosen = [t.strip() for t in types.split(",") if t.strip()] if types else None
+        from controleval.cli import parse_types
+
+        chosen = parse_types(types)
         for d in run_teacher(seed_list, out, compact=compact, types=chosen, limit=limit, workers=workers,
                              perturb=perturb, progress=not quiet, protocol=protocol, teacher=teacher):
             typer.echo(str(d))
@@ -162,7 +164,9 @@ def eval_command(
 
     from controleval.methods import get_method
 
-    selected = [t.strip() for t in types.split(",") if t.strip()] if types else None
+    from controleval.cli import parse_types
+
+    selected = parse_types(types)
     if reference is None:
         reference = "expert,stepwise,hand-rule,pidtune" if protocol == "paper" else "expert,pidtune"
     if adapter is None:

@@ -68,10 +68,13 @@ class Recipe:
 
     @classmethod
     def load(cls, path: str | Path) -> "Recipe":
+        from controlagent.config import read_settings_text
+
         path = Path(path)
+        text = read_settings_text(path, "recipe", FinetuneError)
         try:
-            data = tomllib.loads(path.read_text("utf-8"))
-        except (OSError, tomllib.TOMLDecodeError) as exc:
+            data = tomllib.loads(text)
+        except tomllib.TOMLDecodeError as exc:
             raise FinetuneError(f"cannot read recipe {path}: {exc}") from None
         flat: dict[str, Any] = {}
         for key, value in data.items():
@@ -84,11 +87,43 @@ class Recipe:
         if unknown:
             raise FinetuneError(f"{path}: unknown recipe key(s) {', '.join(unknown)}")
         recipe = cls(**flat)
+        recipe.check(str(path))
         for key in ("dataset", "out"):
             value = getattr(recipe, key)
             if value and not Path(value).expanduser().is_absolute():
                 setattr(recipe, key, str((path.parent / value).resolve()))
         return recipe
+
+
+    def check(self, where: str = "recipe") -> None:
+        """Refuse values no training run can use (FinetuneError naming the key), before any model loads."""
+        def bad(key: str, what: str) -> None:
+            raise FinetuneError(f"{where}: {key} must be {what}, got {getattr(self, key)!r}")
+
+        for key in ("base", "dataset", "out", "split", "val_split", "decay"):
+            if not isinstance(getattr(self, key), str):
+                bad(key, "a string")
+        if self.decay not in ("constant", "linear"):
+            bad("decay", "'constant' or 'linear'")
+        if not (isinstance(self.target_modules, list) and self.target_modules
+                and all(isinstance(m, str) and m for m in self.target_modules)):
+            bad("target_modules", "a non-empty list of module names")
+        for key, low, high in (("r", 1, 4096), ("batch_size", 1, 65_536), ("max_steps", 0, 10**9),
+                               ("max_len", 16, 1 << 20), ("seed", 0, 2**32 - 1), ("checkpoint_every", 1, 10**9),
+                               ("warmup_steps", 0, 10**9), ("limit", 0, 10**12), ("val_limit", 0, 10**12)):
+            value = getattr(self, key)
+            if isinstance(value, bool) or not isinstance(value, int) or not low <= value <= high:
+                bad(key, f"a whole number within [{low}, {high}]")
+        for key, low, high, closed in (("lr", 0.0, 10.0, False), ("alpha", 0.0, 1e6, False),
+                                       ("epochs", 0.0, 1e6, False), ("dropout", 0.0, 1.0, None),
+                                       ("weight_decay", 0.0, 1e3, True), ("final_lr_fraction", 0.0, 1.0, True)):
+            value = getattr(self, key)
+            number = isinstance(value, (int, float)) and not isinstance(value, bool) and math.isfinite(value)
+            inside = number and (low <= value <= high if closed else low < value <= high if closed is False
+                                 else low <= value < high)
+            if not inside:
+                interval = {True: f"[{low:g}, {high:g}]", False: f"({low:g}, {high:g}]", None: f"[{low:g}, {high:g})"}
+                bad(key, f"a finite number within {interval[closed]}")
 
 
 def _threads() -> int:
@@ -387,6 +422,7 @@ def train(recipe: Recipe, *, resume: bool = False, progress: TextIO | None | boo
     loss history and training time are carried on. A first Ctrl-C (or SIGTERM) stops at
     the end of the current step, saves ``checkpoint-last`` and raises ``KeyboardInterrupt``.
     """
+    recipe.check()  # also the values a command line put over the recipe file's (--max-steps)
     with quiet_libraries():
         return _train(recipe, resume, sys.stderr if progress is True else (progress or None))
 

@@ -264,3 +264,52 @@ def test_nothing_cites_a_document_outside_the_repository():
     assert cited == []
     for name in ("controller", "evaluator", "design-loop", "controleval", "metrics"):
         assert (ROOT / "docs" / f"{name}.md").is_file()
+
+
+# ----------------------------------------------------------------------------- issue 17, class 6
+
+def test_numpy_scalars_and_fractions_are_taken_as_floats(tmp_path: Path) -> None:
+    from fractions import Fraction
+
+    d = ca.design("19.95/(s+0.3897)", pm=np.float32(71.54), ts=(Fraction(1, 200), np.float64(3.726)),
+                  sse=np.float16(0.5), backend="expert", seed=np.int64(3), max_iter=np.int32(5), out=tmp_path)
+    assert d.success and d.requirements.phase_margin_min == float(np.float32(71.54))
+    records = [json.loads(line) for line in (tmp_path / "trace.jsonl").read_text().splitlines()]
+    assert len(records) >= 3  # route, an iteration, final: nothing failed to serialise
+    assert type(d.requirements.settling_time_min) is float and d.requirements.settling_time_min == 0.005
+
+
+@pytest.mark.parametrize("kwargs, message", [
+    ({"seed": 1.5}, "seed must be a whole number"),
+    ({"seed": True}, "seed must be a number"),
+    ({"pm": True}, "pm must be a number"),
+    ({"pm": "60"}, "pm must be a number"),
+    ({"ts": ("0.1", 3)}, r"ts\[0\] must be a number"),
+    ({"backend": ""}, "backend must not be empty"),
+    ({"backend": 3}, "backend must be a string"),
+    ({"model": "  "}, "model must not be empty"),
+    ({"max_iter": 10**6}, "max_iter must be within"),
+    ({"max_iter": 2.5}, "max_iter must be a whole number"),
+    ({"temperature": np.bool_(True)}, "temperature must be a number"),
+    ({"pm": 10**400}, "too large"),
+])
+def test_api_refuses_what_is_not_a_number_or_a_name(kwargs: dict, message: str) -> None:
+    from controlagent.arguments import ArgumentError
+
+    options = {"pm": 60, "ts": (0.1, 10), "backend": "expert", **kwargs}
+    with pytest.raises(ArgumentError, match=message):
+        ca.design("1/(s+1)", **options)
+
+
+from hypothesis import given, settings, strategies as st  # noqa: E402
+
+
+@settings(max_examples=40, deadline=None)
+@given(st.integers(1, 89), st.sampled_from([float, np.float32, np.float64, np.int64, int, "fraction"]))
+def test_requirements_are_the_same_whatever_number_type(pm: int, kind: object) -> None:
+    from fractions import Fraction
+
+    convert = (lambda v: Fraction(v)) if kind == "fraction" else kind
+    req = ca.requirements(convert(pm), (convert(1), convert(5)))  # type: ignore[operator]
+    assert req == ca.requirements(float(pm), (1.0, 5.0))
+    assert json.dumps(req.to_dict())

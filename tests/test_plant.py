@@ -133,3 +133,58 @@ def test_random_text_parses_or_raises_plant_error(text):
         assert str(exc)
     else:
         assert isinstance(g, Plant) and g.delay >= 0 and len(g.num) <= len(g.den)
+
+
+# ----------------------------------------------------------------------------- issue 17, class 7
+
+def test_python_control_coefficients_are_taken_exactly() -> None:
+    import control as ct
+
+    from controlagent.plant import as_plant
+
+    g = as_plant(ct.tf([1], [1, 1e6, 1e-7]))
+    assert g == parse_plant("1/(s^2 + 1e6 s + 1e-7)")
+    assert g.den == (1.0, 1e6, 1e-7) and g.agent == 3  # no integrator appears: second-order stable
+    with pytest.raises(PlantError, match="below the 1e-12 limit"):
+        as_plant(ct.tf([1], [1, 1e6, 1e-13]))  # refused with a message, as the text form is, never dropped
+    with pytest.raises(PlantError, match="below the 1e-12 limit"):
+        parse_plant("1/(s^2 + 1e6 s + 1e-13)")
+
+
+@given(st.lists(st.floats(0.01, 100), min_size=1, max_size=3), st.lists(st.floats(0.01, 100), min_size=1, max_size=3))
+def test_python_control_and_scipy_plants_keep_every_coefficient(num: list[float], tail: list[float]) -> None:
+    import control as ct
+    from scipy import signal
+
+    from controlagent.plant import as_plant
+
+    den = [1.0, *tail]
+    num = num[: len(den)]
+    expected = Plant.from_coeffs(num, den)
+    assert as_plant(ct.tf(num, den)) == expected
+    assert as_plant(signal.lti(num, den)) == expected
+
+
+@pytest.mark.parametrize("num, den, delay, message", [
+    (("19.95",), (1.0, 0.3897), 0.0, "not a finite float"),
+    ((1.0, 2.0, 3.0), (1.0, 1.0), 0.0, "improper"),
+    ((1.0,), (2.0, 1.0), 0.0, "monic"),
+    ((1.0,), (1.0,), 0.0, "monic"),
+    ((), (1.0, 1.0), 0.0, "non-empty"),
+    ([1.0], (1.0, 1.0), 0.0, "tuple"),
+    ((math.nan,), (1.0, 1.0), 0.0, "finite"),
+    ((1.0,), (1.0, 1.0), -1.0, "delay"),
+    ((1.0,), (1.0, 1.0), math.inf, "delay"),
+    ((0.0,), (1.0, 1.0), 0.0, "numerator is zero"),
+    ((1.0,), (1.0, 1e-20), 0.0, "limit"),
+])
+def test_plant_constructor_checks_its_invariants(num: object, den: object, delay: float, message: str) -> None:
+    with pytest.raises(PlantError, match=message):
+        Plant(num, den, delay)  # type: ignore[arg-type]
+
+
+def test_directly_built_improper_plant_never_evaluates() -> None:
+    import controlagent as ca
+
+    with pytest.raises(PlantError):
+        ca.evaluate(Plant((1.0, 0.0, 0.0), (1.0, 1.0)), ([1], [1, 0]), ca.Requirements(45, 0.1, 10))
