@@ -869,3 +869,16 @@ def test_sigterm_ends_a_run_with_the_documented_status(tmp_path: Path) -> None:
     assert process.returncode == -signal.SIGTERM and 128 + signal.SIGTERM == 143  # a shell shows 143
     assert "Traceback" not in stderr
     assert all(json.loads(r) for r in (out / "results.jsonl").read_text().splitlines())
+
+
+def test_manifest_argv_and_base_url_are_redacted() -> None:
+    from controleval.runner import _redacted_manifest
+
+    manifest = {"base_url": "http://127.0.0.1:1/v1?token=T0K-s3cret",
+                "commands": [{"argv": ["controlagent", "eval", "run", "--base-url", "http://u:PW-s3cret@h:1/v1",
+                                       "--base-url=https://h/v1?api_key=AK-s3cret&x=1", "--limit", "1"]},
+                             {"argv": None}]}
+    text = json.dumps(_redacted_manifest(manifest))
+    for secret in ("T0K-s3cret", "PW-s3cret", "AK-s3cret"):
+        assert secret not in text
+    assert '"--limit", "1"' in text and "x=1" in text
