@@ -17,8 +17,9 @@
   The bound ``|y - y_ss| <= sum |r_i| exp(Re(p_i) t)`` gives a horizon after which the
   response provably stays inside the 2% band, so no slow mode (a PI tail) is cut off and
   the settling time is found exactly (Brent on the last band exit), not on a grid.
-  Delays in the time domain use a Padé approximation (order ``pade_order``);
-  :func:`simulate_delayed_step` is an exact delayed simulation to compare against.
+  With a delay the time figures come from the exact delay instead
+  (:mod:`controlagent.delayed`, the method of steps); a Padé model (order ``pade_order``)
+  only supplies the reported closed-loop poles and a first guess of the horizon.
 * Unstable or non-settling designs get ``stable=False`` and ``None`` for time figures;
   a NaN is never reported as a number.
 """
@@ -35,7 +36,7 @@ import numpy as np
 
 from controlagent._blas import single_thread_blas
 from controlagent.errors import ControlAgentError, EvaluationError
-from controlagent.limits import MAX_DELAY_TURNS
+from controlagent.limits import MAX_DELAY_TURNS, MAX_PADE_ORDER
 from controlagent.loopshape import Controller
 from controlagent.plant import Plant, _trim
 
@@ -618,8 +619,9 @@ def evaluate(
     Parameters
     ----------
     pade_order : int
-        Order of the Padé model of a plant delay, used for closed-loop poles and the step
-        response (margins always use the exact delay).
+        Order (1 to ``MAX_PADE_ORDER``) of the Padé model of a plant delay, used only for
+        the reported closed-loop poles and a first guess of the settling horizon. Margins,
+        stability and the time figures always use the exact delay.
     stability_margin : float
         Closed-loop poles must satisfy ``Re(p) < -stability_margin`` (the paper uses 0.01).
 
@@ -633,6 +635,8 @@ def evaluate(
     >>> round(perf.phase_margin, 6), round(perf.gain_crossover, 6), round(perf.settling_time, 6)
     (90.0, 2.0, 1.956012)
     """
+    if isinstance(pade_order, bool) or not isinstance(pade_order, int) or not 1 <= pade_order <= MAX_PADE_ORDER:
+        raise EvaluationError(f"the Padé order must be an integer from 1 to {MAX_PADE_ORDER}; got {pade_order!r}")
     with single_thread_blas():
         return _evaluate(plant, controller, pade_order, stability_margin)
 
@@ -661,25 +665,76 @@ def _evaluate(plant: Plant, controller: Controller, pade_order: int, stability_m
                 notes.append(f"the Padé-{pade_order} model looks stable, but the exact delayed loop has "
                              f"{rhp} right-half-plane root(s)")
             stable = False
-        elif not stable:
-            notes.append(f"the exact delayed loop is stable but its Padé-{pade_order} model is not; "
-                         "raise --pade-order to get time-domain figures")
-            return Performance(True, **_margin_fields(m), settling_time=None, overshoot=None, rise_time=None,
-                               steadystate_error=None, closed_loop_poles=cl_poles, time_model=model,
-                               notes=tuple(notes))
+        elif np.any(poles.real >= 0):
+            notes.append(f"the exact delayed loop is stable but its Padé-{pade_order} model is not "
+                         "(an artefact of the rational model; the time figures use the exact delay)")
+            stable = bool(stability_margin <= 0)
     if not stable:
         worst = max(poles.real)
         notes.append(f"closed loop unstable: a pole of the {model} model has real part {worst:.4g}")
         return Performance(False, **_margin_fields(m), settling_time=None, overshoot=None, rise_time=None,
                            steadystate_error=None, closed_loop_poles=cl_poles, time_model=model, notes=tuple(notes))
-    resp = _step_response(_pad_to(num, char_t.size), char_t, poles)
-    times = step_metrics(resp)
-    if times["settling_time"] is None:
-        notes.append("the closed loop has zero DC gain: the output does not follow a step")
     l0 = _dc_loop_gain(loop)
     sse = 0.0 if math.isinf(l0) else abs(1.0 / (1.0 + l0))
+    if plant.delay:
+        times, model = _delayed_times(plant, controller, loop, m, (num, char_t, poles), notes)
+    else:
+        times = step_metrics(_step_response(_pad_to(num, char_t.size), char_t, poles))
+        if times["settling_time"] is None:
+            notes.append("the closed loop has zero DC gain: the output does not follow a step")
     return Performance(True, **_margin_fields(m), **times, steadystate_error=float(sse),
                        closed_loop_poles=cl_poles, time_model=model, notes=tuple(notes))
+
+
+def _fastest(plant: Plant, controller: Controller, m: dict[str, Any]) -> float:
+    """The highest frequency the delayed loop's signals carry: block poles and crossovers."""
+    roots = [abs(r) for p in (plant.den, controller.den) if len(p) > 1 for r in np.roots(np.asarray(p, float))]
+    freqs = [*m["gain_crossovers"], m["phase_crossover"] or 0.0]
+    return max([1e-300, *roots, *freqs])
+
+
+def _delayed_times(plant: Plant, controller: Controller, loop: _Loop, m: dict[str, Any],
+                   pade_model: tuple[np.ndarray, np.ndarray, np.ndarray],
+                   notes: list[str]) -> tuple[dict[str, float | None], str]:
+    """Time figures of a stable delayed loop from the exact delay (method of steps).
+
+    The horizon starts from the Padé model's modal bound and doubles until the last
+    quarter of the run stays within half the band. A loop that would need more than
+    ``MAX_BLOCKS`` delay intervals gets no time figures, and a note, rather than Padé ones.
+    """
+    from controlagent import delayed
+
+    none: dict[str, float | None] = {"settling_time": None, "overshoot": None, "rise_time": None}
+    l0 = _dc_loop_gain(loop)
+    final = 1.0 if math.isinf(l0) else l0 / (1.0 + l0)
+    if final == 0 or not math.isfinite(final):
+        notes.append("the closed loop has zero DC gain: the output does not follow a step")
+        return none, "exact"
+    tau = plant.delay
+    _, steps = delayed.step_size(tau, _fastest(plant, controller, m))
+    t_end = _pade_horizon(pade_model, SETTLING_BAND * abs(final)) or 20 * tau
+    t_end += 4 * tau
+    while True:
+        blocks = int(math.ceil(t_end / tau)) + 1
+        if blocks > delayed.MAX_BLOCKS or blocks * (steps + 1) > delayed.MAX_SAMPLES:
+            notes.append(f"the exact delayed step response would need more than {delayed.MAX_BLOCKS} delay "
+                         "intervals (the loop settles far slower than its delay); no time figures")
+            return none, "exact"
+        t, y = delayed.simulate(np.asarray(plant.num, float), np.asarray(plant.den, float),
+                                np.asarray(controller.num, float), np.asarray(controller.den, float),
+                                tau, blocks, steps)
+        if np.all(np.isfinite(y)) and delayed.settled(t, y, final, SETTLING_BAND):
+            return delayed.sampled_metrics(t, y, final, SETTLING_BAND), "exact"
+        t_end *= 2
+
+
+def _pade_horizon(pade_model: tuple[np.ndarray, np.ndarray, np.ndarray], band_amp: float) -> float | None:
+    """The modal settling horizon of the Padé model, a first guess for the exact one."""
+    num, char, poles = pade_model
+    if np.any(poles.real >= 0):
+        return None
+    horizon = _step_response(_pad_to(num, char.size), char, poles).horizon(band_amp)
+    return horizon if math.isfinite(horizon) and horizon > 0 else None
 
 
 def _pad_to(p: np.ndarray, size: int) -> np.ndarray:

@@ -99,7 +99,8 @@ def evaluate(plant: Any, controller: Any, requirements: Requirements | Mapping[s
     delay : float, optional
         Plant input delay in seconds, for systems that cannot hold one.
     pade_order : int
-        Padé order of the delay in the time domain (margins use the exact delay).
+        Padé order (1 to 8) of the delay, for the reported closed-loop poles only; margins,
+        stability and time figures use the exact delay.
 
     Returns
     -------

@@ -78,7 +78,8 @@ def evaluate(
     sse: opt.Sse = None,
     gm: opt.Gm = None,
     overshoot: opt.Overshoot = None,
-    pade_order: int = typer.Option(5, "--pade-order", min=1, max=12, help="Padé order for a delay in the time domain."),
+    pade_order: int = typer.Option(5, "--pade-order", min=1, max=8,
+                                   help="Padé order of a delay, for the reported closed-loop poles only."),
     plot: Optional[Path] = typer.Option(None, "--plot", parser=out_dir_arg, help="Write bode.png and step.png into this directory."),
     as_json: bool = typer.Option(False, "--json", help="Print one JSON object instead of a table."),
 ) -> None:
@@ -127,7 +128,8 @@ def evaluate(
         for note in perf.notes:
             typer.echo(f"note: {note}")
         if g.delay:
-            typer.echo(f"note: time response uses a Padé-{pade_order} delay model; margins use the exact delay")
+            typer.echo(f"note: margins, stability and time figures use the exact delay; the poles listed are "
+                       f"those of a Padé-{pade_order} model")
         typer.echo("")
         typer.echo("SUCCESS: every requirement holds." if result.success else
                    "FAILED: " + " ".join(v.message for v in result.verdicts.values() if not v.ok))

@@ -23,6 +23,8 @@ MAX_DELAY = 1e3
 #: Largest delay x bandwidth product, in turns of phase (``delay * w / 2 pi``) the
 #: evaluator follows; a loop whose delay wraps the phase more often is refused.
 MAX_DELAY_TURNS = 2_000
+#: Highest Padé order of a delay (higher orders lose their poles to rounding in double precision).
+MAX_PADE_ORDER = 8
 #: Range of the loop-shaping crossover ``omega_L`` (rad/s) and the largest shape factor.
 MIN_OMEGA, MAX_OMEGA = 1e-6, 1e6
 MAX_BETA = 1e6

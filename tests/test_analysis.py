@@ -194,16 +194,21 @@ def test_pade_matches_python_control():
 @pytest.mark.parametrize("order, tol", [(5, 0.005), (1, 0.2)])
 def test_pade_step_vs_exact_delayed_simulation(order, tol):
     """Padé-5 is within 0.5% of an exact delayed simulation in Ts and 3% of y(t) (the gap
-    sits just after the dead time, which no rational model reproduces); Padé-1 is worse."""
+    sits just after the dead time, which no rational model reproduces); Padé-1 is worse.
+    The evaluator's own figure comes from the exact delay whatever the order."""
+    from controlagent.analysis import step_metrics
+
     g = parse_plant("2*exp(-0.5s)/(s+1)")
     k = loop_shaping(g, 0.9, 1.5)
     perf = evaluate(g, k, pade_order=order)
-    t, y = simulate_delayed_step(g, k, t_end=8 * perf.settling_time, steps_per_delay=400)
-    ts_exact = settling_time_of(t, y, 1.0)
-    gap = abs(perf.settling_time - ts_exact) / ts_exact
     resp = step_response(g, k, order)
+    ts_pade = step_metrics(resp)["settling_time"]
+    t, y = simulate_delayed_step(g, k, t_end=8 * ts_pade, steps_per_delay=400)
+    ts_exact = settling_time_of(t, y, 1.0)
+    gap = abs(ts_pade - ts_exact) / ts_exact
+    assert perf.time_model == "exact" and perf.settling_time == pytest.approx(ts_exact, rel=2e-3)
     curve_gap = float(np.max(np.abs(resp(t) - y)))
-    print(f"Padé-{order}: Ts {perf.settling_time:.4f} vs exact {ts_exact:.4f} ({gap:.2%}), max |dy| {curve_gap:.4f}")
+    print(f"Padé-{order}: Ts {ts_pade:.4f} vs exact {ts_exact:.4f} ({gap:.2%}), max |dy| {curve_gap:.4f}")
     assert gap < tol
     if order == 5:
         assert curve_gap < 0.03
