@@ -92,9 +92,8 @@ def delayed_loops(draw: st.DrawFn) -> tuple[Plant, float, float, float | None]:
     return plant, omega_l, draw(st.floats(0.5, 8.0)), beta_l
 
 
-@settings(max_examples=200, deadline=None, suppress_health_check=[HealthCheck.filter_too_much, HealthCheck.too_slow])
-@given(delayed_loops())
-def test_delayed_time_figures_agree_with_exact_integration(loop: tuple[Plant, float, float, float | None]) -> None:
+def check_against_exact_integration(loop: tuple[Plant, float, float, float | None]) -> None:
+    """The evaluator's overshoot and settling time of one random loop, against the reference."""
     plant, omega_l, beta_b, beta_l = loop
     k = loop_shaping(plant, omega_l, beta_b, beta_l)
     try:
@@ -114,6 +113,23 @@ def test_delayed_time_figures_agree_with_exact_integration(loop: tuple[Plant, fl
     assert perf.overshoot == pytest.approx(os_ref, abs=OVERSHOOT_TOL)
     assert ts_early * (1 - TS_REL) <= perf.settling_time <= ts_late * (1 + TS_REL)
     assert perf.time_model == "exact"
+
+
+LOOSE = [HealthCheck.filter_too_much, HealthCheck.too_slow]
+
+
+@settings(max_examples=25, deadline=None, suppress_health_check=LOOSE)
+@given(delayed_loops())
+def test_delayed_time_figures_agree_with_exact_integration(loop: tuple[Plant, float, float, float | None]) -> None:
+    check_against_exact_integration(loop)
+
+
+@pytest.mark.slow
+@settings(max_examples=200, deadline=None, suppress_health_check=LOOSE)
+@given(delayed_loops())
+def test_200_delayed_loops_agree_with_exact_integration(loop: tuple[Plant, float, float, float | None]) -> None:
+    """The acceptance run of issue 17 (about four minutes on two busy cores)."""
+    check_against_exact_integration(loop)
 
 
 def test_issue_17_reproduction_overshoots_as_the_exact_loop():
