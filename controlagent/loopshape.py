@@ -101,13 +101,16 @@ def loop_shaping(
         Integral boost shape, >= 0; larger adds phase at crossover, smaller adds
         low-frequency gain.
     beta_l : float, optional
-        Lead ratio, >= 1; omitted for the PI-only structure.
+        Lead ratio, >= 1; omitted for the PI-only structure. At exactly 1 the lead is
+        the identity, so K(s) is the minimal PI (no pole/zero pair that cancels).
 
     Examples
     --------
     >>> k = loop_shaping("19.95/(s+0.3897)", omega_l=3, beta_b=3.16)
     >>> sorted(k.params), round(k.params["Kp"], 4)
     (['Kp', 'beta_b', 'omega_L'], 0.1516)
+    >>> loop_shaping("1/(s*(s+1))", omega_l=1, beta_b=2, beta_l=1).den   # a trivial lead: a PI
+    (1.0, 0.0)
     """
     for name, v in (("omega_L", omega_l), ("beta_b", beta_b)) + ((("beta_l", beta_l),) if beta_l is not None else ()):
         if isinstance(v, bool) or not isinstance(v, (int, float, np.integer, np.floating)) or not math.isfinite(v):
@@ -132,8 +135,9 @@ def loop_shaping(
     den = np.array([1.0, 0.0])
     params = {"omega_L": float(omega_l), "beta_b": float(beta_b)}
     if beta_l is not None:
-        num = np.polymul(num, [beta_l, omega_l])
-        den = np.polymul(den, [1.0, beta_l * omega_l])
+        if beta_l != 1:  # beta_l = 1 is no lead: Kl = (s + omega_L)/(s + omega_L), left out, not cancelled
+            num = np.polymul(num, [beta_l, omega_l])
+            den = np.polymul(den, [1.0, beta_l * omega_l])
         params["beta_l"] = float(beta_l)
     params["Kp"] = float(kp)
     return Controller(tuple(float(x) for x in _trim(num)), tuple(float(x) for x in den), params)
