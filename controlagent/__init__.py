@@ -9,7 +9,8 @@ The public API, for use from Python and notebooks::
     >>> ca.evaluate("19.95/(s+0.3897)", d.controller, d.requirements).success
     True
 
-:func:`design` runs the agent loop, :func:`evaluate` measures one controller,
+:func:`design` runs the agent loop (an :class:`Agent` keeps a model loaded for many
+designs; :func:`design` keeps its own until :func:`close`), :func:`evaluate` measures one controller,
 :func:`loop_shaping` builds the controller family the agents tune, and
 :class:`Plant`, :class:`Controller` and :class:`Requirements` are the values they use.
 Plants may be text, ``(num, den[, delay])``, python-control or scipy systems; results
@@ -24,11 +25,13 @@ from controlagent.errors import ControlAgentError, ControllerError, PlantError, 
 from controlagent.loopshape import Controller, as_controller, loop_shaping
 from controlagent.plant import Plant, as_plant, parse_plant
 from controlagent.requirements import Requirements
+from controlagent.session import Agent, close
 
 __version__ = "0.1.0"
 
 __all__ = [
     "PROTOCOLS",
+    "Agent",
     "ControlAgentError",
     "Controller",
     "ControllerError",
@@ -41,6 +44,7 @@ __all__ = [
     "__version__",
     "as_controller",
     "as_plant",
+    "close",
     "design",
     "evaluate",
     "loop_shaping",

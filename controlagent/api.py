@@ -15,10 +15,10 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from controlagent.agents.loop import DesignResult, LoopOptions, check_protocol
+from controlagent.agents.loop import DesignResult, check_protocol
 from controlagent.agents.router import Route
 from controlagent.analysis import Performance
-from controlagent.errors import RequirementsError
+from controlagent.errors import ControlAgentError, RequirementsError
 from controlagent.loopshape import Controller, as_controller
 from controlagent.plant import Plant, as_plant
 from controlagent.requirements import Assessment, Requirements, Verdict, assess, parse_ts_window
@@ -32,22 +32,70 @@ def requirements(pm: float, ts: tuple[float, float] | str, sse: float | None = N
     >>> requirements(60, "0.5:3").describe()
     'closed-loop stable, phase margin >= 60 deg, settling time (2%) between 0.5 s and 3 s'
     """
-    if isinstance(ts, str):
-        lo, hi = parse_ts_window(ts)
-    else:
-        try:
-            lo, hi = ts
-        except (TypeError, ValueError):
-            raise RequirementsError(f"ts must be (min, max) or 'min:max' in seconds, got {ts!r}") from None
+    lo, hi = _ts_window(ts)
     return Requirements(pm, lo, hi, sse, gm, overshoot)
 
 
-def _requirements(value: Requirements | Mapping[str, Any] | None) -> Requirements | None:
-    if value is None or isinstance(value, Requirements):
+#: The short names of :func:`requirements` and the :class:`Requirements` fields they stand for.
+SHORT_NAMES: dict[str, str] = {"pm": "phase_margin_min", "sse": "steadystate_error_max", "gm": "gain_margin_min",
+                               "overshoot": "overshoot_max"}
+_FIELDS = ("phase_margin_min", "settling_time_min", "settling_time_max", "steadystate_error_max", "gain_margin_min",
+           "overshoot_max")
+
+
+def requirements_from(value: Requirements | Mapping[str, Any] | None = None, **short: Any) -> Requirements | None:
+    """:class:`Requirements` from a Requirements, a mapping, or keywords; None when none is given.
+
+    A mapping may use the short names (``pm``, ``ts``, ``sse``, ``gm``, ``overshoot``) or
+    the field names (``phase_margin_min``, ...); an unknown or missing name is a
+    :class:`~controlagent.errors.RequirementsError` that lists the known ones.
+
+    >>> requirements_from({"pm": 60, "ts": (1, 3)}).settling_time_max
+    3
+    >>> requirements_from(pm=45, ts="0.5:2").phase_margin_min
+    45
+    """
+    short = {k: v for k, v in short.items() if v is not None}
+    if value is not None and short:
+        raise RequirementsError(f"give the requirements either as one value or as {', '.join(short)}=..., not both")
+    if value is None and not short:
+        return None
+    if isinstance(value, Requirements):
         return value
-    if isinstance(value, Mapping):
-        return Requirements.from_dict(dict(value))
-    raise TypeError(f"requirements must be a Requirements or a mapping of its fields, not {type(value).__name__!r}")
+    if value is not None and not isinstance(value, Mapping):
+        raise RequirementsError("requirements must be a Requirements, a mapping such as {'pm': 60, 'ts': (1, 3)}, "
+                                f"or the keywords pm=, ts=; got {type(value).__name__!r}")
+    given = dict(value if value is not None else short)
+    known = set(SHORT_NAMES) | {"ts"} | set(_FIELDS)
+    unknown = sorted(str(k) for k in given if k not in known)
+    if unknown:
+        raise RequirementsError(f"unknown requirement name(s) {', '.join(map(repr, unknown))}; use pm, ts, sse, gm, "
+                                "overshoot (or the Requirements field names)")
+    fields = {SHORT_NAMES.get(k, k): v for k, v in given.items() if k != "ts" and v is not None}
+    if "ts" in given and given["ts"] is not None:
+        if "settling_time_min" in given or "settling_time_max" in given:
+            raise RequirementsError("give the settling-time window as ts or as settling_time_min/max, not both")
+        fields["settling_time_min"], fields["settling_time_max"] = _ts_window(given["ts"])
+    missing = [name for name, f in (("pm", "phase_margin_min"), ("ts", "settling_time_min"),
+                                    ("ts", "settling_time_max")) if f not in fields]
+    if missing:
+        raise RequirementsError(f"requirements need {' and '.join(dict.fromkeys(missing))} "
+                                "(e.g. pm=60, ts=(1, 3))")
+    return Requirements(**fields)
+
+
+def _ts_window(ts: Any) -> tuple[float, float]:
+    if isinstance(ts, str):
+        return parse_ts_window(ts)
+    try:
+        lo, hi = ts
+    except (TypeError, ValueError):
+        raise RequirementsError(f"ts must be (min, max) or 'min:max' in seconds, got {ts!r}") from None
+    return lo, hi
+
+
+def _requirements(value: Requirements | Mapping[str, Any] | None) -> Requirements | None:
+    return requirements_from(value)
 
 
 @dataclass(frozen=True)
@@ -71,6 +119,36 @@ class Evaluation:
     requirements: Requirements | None = None
     verdicts: dict[str, Verdict] = field(default_factory=dict, repr=False)
 
+    def __repr__(self) -> str:
+        from controlagent.display import evaluation_repr
+
+        return evaluation_repr(self)
+
+    def _repr_html_(self) -> str:
+        from controlagent.display import evaluation_html
+
+        return evaluation_html(self)
+
+    def _repr_markdown_(self) -> str:
+        from controlagent.display import evaluation_markdown
+
+        return evaluation_markdown(self)
+
+    def plot(self, which: str | None = None, *, pade_order: int = 5) -> Any:
+        """The Bode and step pictures (matplotlib Figures); ``which="bode"`` or ``"step"`` for one.
+
+        Returns a ``DesignFigures(bode, step)`` named tuple, or the one Figure asked for.
+        """
+        from controlagent.plots import figures_for
+
+        return figures_for(self, which, pade_order)
+
+    def step_response(self, t: Any = None, *, pade_order: int = 5) -> tuple[Any, Any]:
+        """Closed-loop unit step response as arrays ``(t, y)`` (diverging when the loop is unstable)."""
+        from controlagent.plots import step_data
+
+        return step_data(self.plant, self.controller, self.metrics, self.requirements, pade_order, t)
+
     def to_dict(self) -> dict[str, Any]:
         """JSON-friendly form (the shape of ``controlagent evaluate --json``, without plots)."""
         return {"success": self.success, "agent": self.plant.agent, "plant": self.plant.to_dict(),
@@ -85,6 +163,8 @@ def _verdicts_dict(verdicts: Mapping[str, Verdict]) -> dict[str, Any]:
 
 
 def evaluate(plant: Any, controller: Any, requirements: Requirements | Mapping[str, Any] | None = None, *,
+             pm: float | None = None, ts: tuple[float, float] | str | None = None, sse: float | None = None,
+             gm: float | None = None, overshoot: float | None = None,
              delay: float | None = None, pade_order: int = 5) -> Evaluation:
     """Measure the unity-feedback loop of ``plant`` and ``controller``.
 
@@ -95,7 +175,10 @@ def evaluate(plant: Any, controller: Any, requirements: Requirements | Mapping[s
     controller : str, tuple, Controller, control.TransferFunction or scipy.signal.lti
         The controller ``K(s)``, e.g. from :func:`controlagent.loopshape.loop_shaping`.
     requirements : Requirements or mapping, optional
-        When given, every requirement gets a verdict.
+        When given, every requirement gets a verdict. A mapping may use the short names
+        (``{"pm": 60, "ts": (1, 3)}``) or the :class:`Requirements` field names.
+    pm, ts, sse, gm, overshoot : optional
+        The requirements as keywords instead (as in :func:`design`): ``pm=60, ts=(1, 3)``.
     delay : float, optional
         Plant input delay in seconds, for systems that cannot hold one.
     pade_order : int
@@ -111,10 +194,12 @@ def evaluate(plant: Any, controller: Any, requirements: Requirements | Mapping[s
     >>> e = ca.evaluate("1/(s+1)", ([2, 2], [1, 0]), ca.Requirements(60, 0.5, 3))
     >>> e.success, round(e.metrics.phase_margin, 3), round(e.metrics.settling_time, 4)
     (True, 90.0, 1.956)
+    >>> ca.evaluate("1/(s+1)", "2(s+1)/s", pm=60, ts=(0.5, 3))
+    Evaluation(success=True, K(s)='(2s + 2)/(s)', stable=True, PM=90 deg, Ts=1.956 s)
     """
     g = as_plant(plant, delay=delay)
     k = as_controller(controller)
-    req = _requirements(requirements)
+    req = requirements_from(requirements, pm=pm, ts=ts, sse=sse, gm=gm, overshoot=overshoot)
     from controlagent.analysis import evaluate as measure
 
     perf = measure(g, k, pade_order=pade_order)
@@ -124,9 +209,12 @@ def evaluate(plant: Any, controller: Any, requirements: Requirements | Mapping[s
     return Evaluation(result.success, g, k, perf, req, dict(result.verdicts))
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, repr=False)
 class Design:
     """The outcome of :func:`design`: the successful controller, or the best failed one and why.
+
+    In a notebook it shows as a table (``_repr_html_``/``_repr_markdown_``): the outcome,
+    K(s) and its knobs, the verdict of every requirement and one row per iteration.
 
     Attributes
     ----------
@@ -143,36 +231,117 @@ class Design:
     tokens : dict
         ``{"prompt": n, "completion": m}`` over the whole loop.
     seconds : float
+        Wall seconds of the design loop (routing and model load not included).
     trace : Path or None
         ``trace.jsonl`` in ``out`` (None without ``out``).
+    plant, requirements : Plant, Requirements
+        What was designed for.
+    load_seconds : float
+        Model load (and file checks) this call paid for: 0 when the model was loaded already.
+    route_seconds : float
+        Routing: an LLM call with ``route="llm"``, else a computation (about 0).
+    routing : str
+        ``"computed"`` or ``"llm"``.
     """
 
     success: bool
     agent: int
     iterations: int
     controller: Controller | None
-    metrics: Performance | None = field(repr=False)
-    verdicts: dict[str, Verdict] = field(repr=False)
+    metrics: Performance | None
+    verdicts: dict[str, Verdict]
     reason: str
     tokens: dict[str, int]
     seconds: float
     trace: Path | None
     report: Path | None = None
-    plots: dict[str, str] = field(default_factory=dict, repr=False)
+    plots: dict[str, str] = field(default_factory=dict)
     backend: str = ""
     model: str = ""
     adapter: str | None = None
     protocol: str = "assisted"
-    plant: Plant | None = field(default=None, repr=False)
-    requirements: Requirements | None = field(default=None, repr=False)
-    route: Route | None = field(default=None, repr=False)
-    result: DesignResult | None = field(default=None, repr=False)
+    plant: Plant | None = None
+    requirements: Requirements | None = None
+    route: Route | None = None
+    result: DesignResult | None = None
+    load_seconds: float = 0.0
+    route_seconds: float = 0.0
+    routing: str = "computed"
+
+    def __repr__(self) -> str:
+        from controlagent.display import design_repr
+
+        return design_repr(self)
+
+    def _repr_html_(self) -> str:
+        from controlagent.display import design_html
+
+        return design_html(self)
+
+    def _repr_markdown_(self) -> str:
+        from controlagent.display import design_markdown
+
+        return design_markdown(self)
+
+    def plot(self, which: str | None = None, *, pade_order: int = 5) -> Any:
+        """The Bode and step pictures of the designed loop, as matplotlib Figures.
+
+        The Bode plot marks the crossover, the measured and the *required* phase margin
+        and says PASS or FAIL; the step plot shows the ±2% band and the required
+        settling window; an unstable loop is drawn diverging, with a note.
+
+        Parameters
+        ----------
+        which : {"bode", "step"}, optional
+            One picture; None gives both.
+        pade_order : int
+            Padé order of a delay in the time domain.
+
+        Returns
+        -------
+        DesignFigures or matplotlib.figure.Figure
+            ``DesignFigures(bode, step)`` (a named tuple of Figures, shown side by side in a
+            notebook), or the one Figure asked for.
+
+        Examples
+        --------
+        >>> import controlagent as ca
+        >>> d = ca.design("5/(s+2)", pm=60, ts=(0.5, 3), backend="expert")
+        >>> figs = d.plot()
+        >>> type(figs.bode).__mro__[1].__name__, len(figs.step.axes)
+        ('Figure', 1)
+        """
+        from controlagent.plots import figures_for
+
+        return figures_for(self, which, pade_order)
+
+    def step_response(self, t: Any = None, *, pade_order: int = 5) -> tuple[Any, Any]:
+        """Closed-loop unit step response of the design as arrays ``(t, y)``.
+
+        Without ``t`` the horizon covers the settling time and the required window (an
+        unstable loop: until it has clearly diverged).
+
+        >>> import controlagent as ca
+        >>> t, y = ca.design("5/(s+2)", pm=60, ts=(0.5, 3), backend="expert").step_response()
+        >>> t.shape == y.shape, round(float(y[-1]), 3)
+        (True, 1.0)
+        """
+        from controlagent.errors import ControlAgentError
+        from controlagent.plots import step_data
+
+        if self.controller is None or self.metrics is None or self.plant is None:
+            raise ControlAgentError("no controller was produced, so there is no step response")
+        return step_data(self.plant, self.controller, self.metrics, self.requirements, pade_order, t)
 
     def to_dict(self) -> dict[str, Any]:
-        """JSON-friendly form (the one ``controlagent design --json`` prints)."""
+        """JSON-friendly form (the one ``controlagent design --json`` prints), with plant and requirements."""
         base = self.result.to_dict() if self.result is not None else {}
-        return {**base, "protocol": self.protocol, "adapter": self.adapter,
-                "route": self.route.to_dict() if self.route else None,
+        return {**base, "protocol": self.protocol, "backend": self.backend, "model": self.model,
+                "adapter": self.adapter,
+                "plant": self.plant.to_dict() if self.plant is not None else None,
+                "requirements": self.requirements.to_dict() if self.requirements is not None else None,
+                "route": self.route.to_dict() if self.route else None, "routing": self.routing,
+                "load_seconds": self.load_seconds, "route_seconds": self.route_seconds,
                 "trace": str(self.trace) if self.trace else None,
                 "report": str(self.report) if self.report else None, "plots": self.plots}
 
@@ -198,9 +367,14 @@ def design(
     seed: int = 0,
     temperature: float | None = None,
     compact: bool | None = None,
+    route: str | None = None,
     trust_router: bool = False,
 ) -> Design:
-    """Design a controller with an agent (an LLM or the rule-based expert), verified by Python.
+    """Design a controller with an agent (an LLM or a rule-based engineer), verified by Python.
+
+    The backend stays loaded after the call: later calls with the same backend, model,
+    adapter and protocol reuse it (:func:`controlagent.close` frees it; a
+    :class:`controlagent.Agent` holds one explicitly).
 
     Parameters
     ----------
@@ -217,8 +391,16 @@ def design(
         the model writes every number (``docs/protocols.md``), and the embedded model runs
         the paper specialist unless ``adapter`` says otherwise.
     backend : str, optional
-        ``"llamacpp"``, ``"openai"``, ``"expert"`` or a registered plugin; default: the
-        config file's, else ``"llamacpp"``. Options a backend cannot use are refused.
+        Who designs; default: the config file's, else ``"llamacpp"``:
+
+        * ``"llamacpp"``: the embedded SmolLM2-135M with the protocol's shipped adapter;
+        * ``"openai"``: any OpenAI-compatible server (``base_url``, ``model``, ``api_key_env``);
+        * ``"expert"``: the deterministic rule-based engineer (both protocols);
+        * ``"stepwise"``: the paper specialist's teacher rule (paper protocol only);
+        * ``"hand-rule"``: the crude floor rule (paper protocol only);
+        * a registered plugin name.
+
+        Options a backend cannot use, and a protocol it does not run in, are refused.
     model, adapter, base_url, api_key_env : str, optional
         Backend options (``docs/`` and ``controlagent models list``).
     max_iter : int, optional
@@ -227,13 +409,18 @@ def design(
         Folder for ``trace.jsonl``, ``report.md``, ``bode.png`` and ``step.png``;
         without it nothing is written.
     progress : callable, optional
-        Called with one line of text per step (routing, each iteration), e.g. ``print``.
+        Called with one line of text per step (loading, routing, each iteration), e.g. ``print``.
     seed, temperature : optional
         Sampling settings of LLM backends.
     compact : bool, optional
         Short prompts (default for local models) or full ones (default for HTTP ones).
+    route : {"computed", "llm"}, optional
+        How the task-specific agent is chosen: from the plant's poles, order and delay
+        (default for the embedded model and the rules), or by asking the LLM, cross-checked
+        by that computation (default for HTTP models). The trace records both.
     trust_router : bool
-        Follow the LLM's routing even when it disagrees with the computed plant class.
+        Follow the LLM's routing even when it disagrees with the computed plant class
+        (implies ``route="llm"``).
 
     Returns
     -------
@@ -250,57 +437,29 @@ def design(
     >>> type(d.controller.to_control()).__name__
     'TransferFunction'
     """
-    from controlagent.agents.loop import run_design
-    from controlagent.agents.proposers import make_proposer, proposer_kind
-    from controlagent.agents.router import route as route_plant
-    from controlagent.agents.specs import AGENTS
     from controlagent.llm.base import check_sampling
-    from controlagent.memory import describe_attempt
     from controlagent.outputs import prepare_dir
-    from controlagent.plant import AGENT_CLASSES
-    from controlagent.trace import TraceWriter
+    from controlagent.session import cached_agent
 
-    g = as_plant(plant, delay=delay)
-    req = requirements(pm, ts, sse, gm, overshoot)
+    as_plant(plant, delay=delay)  # everything the caller typed is checked before a model loads
+    requirements(pm, ts, sse, gm, overshoot)
     check_protocol(protocol)
     if max_iter is not None and (isinstance(max_iter, bool) or not isinstance(max_iter, int) or max_iter < 1):
-        raise ValueError(f"max_iter must be a positive integer, got {max_iter!r}")
+        raise ControlAgentError(f"max_iter must be a positive integer, got {max_iter!r}")
     check_sampling(temperature=temperature, seed=seed)
-    out_dir = prepare_dir(out, "--out directory") if out is not None else None  # refused before a model loads
-    say: Callable[[str], Any] = progress or (lambda line: None)
-    kind = proposer_kind(backend)
-    if "adapter" in kind.options:
-        from controlagent.llm.factory import protocol_adapter
+    if out is not None:
+        prepare_dir(out, "--out directory")
+    agent = cached_agent(backend, protocol, progress, model=model, adapter=adapter, base_url=base_url,
+                         api_key_env=api_key_env)
+    return agent.design(plant, pm=pm, ts=ts, sse=sse, gm=gm, overshoot=overshoot, max_iter=max_iter, out=out,
+                        progress=progress, delay=delay, seed=seed, temperature=temperature, compact=compact,
+                        route=route, trust_router=trust_router)
 
-        adapter = protocol_adapter(kind.name, model, adapter, protocol)
-    proposer = make_proposer(kind.name, on_load=say, model=model, adapter=adapter, base_url=base_url,
-                             api_key_env=api_key_env)
-    trace_path = out_dir / "trace.jsonl" if out_dir is not None else None
-    try:
-        rt = route_plant(g, req, proposer.chat_backend, trust_llm=trust_router, seed=seed)
-        if not rt.agreed:
-            say(f"router: the LLM chose agent {rt.llm_agent}, the plant is class {rt.computed_agent}; "
-                f"using {rt.agent}")
-        spec = AGENTS[rt.agent]
-        say(f"agent {spec.number} ({AGENT_CLASSES[spec.number]}), budget {max_iter or spec.budget}, {protocol} "
-            f"protocol, backend {proposer.backend} ({proposer.model}"
-            f"{', adapter ' + proposer.adapter if proposer.adapter else ''})")
-        options = LoopOptions(max_iter=max_iter, compact=kind.local if compact is None else compact, seed=seed,
-                              temperature=temperature, protocol=protocol)
 
-        def on_iteration(k: int, attempt: Any) -> None:
-            say(describe_attempt(k, attempt, spec.knob_names))
-
-        if trace_path is None:
-            result = run_design(g, req, proposer, spec, options, on_iteration=on_iteration)
-        else:
-            trace_path.unlink(missing_ok=True)
-            with TraceWriter(trace_path) as tw:
-                tw.write("route", task=None, plant=g.to_dict(), requirements=req.to_dict(),
-                         backend=proposer.backend, model=proposer.model, protocol=protocol, **rt.to_dict())
-                result = run_design(g, req, proposer, spec, options, trace=tw, on_iteration=on_iteration)
-    finally:
-        proposer.close()
+def design_outcome(g: Plant, req: Requirements, rt: Route, result: DesignResult, proposer: Any, protocol: str,
+                   out_dir: Path | None, trace_path: Path | None, load_seconds: float, route_seconds: float,
+                   routing: str) -> Design:
+    """The :class:`Design` of a finished loop, writing ``report.md`` and the plots into ``out_dir``."""
     best = result.best
     controller = best.controller if best is not None else None
     perf = best.performance if best is not None else None
@@ -309,7 +468,7 @@ def design(
     return Design(result.success, result.agent, result.iterations, controller, perf, verdicts, result.reason,
                   {"prompt": result.prompt_tokens, "completion": result.completion_tokens}, result.seconds,
                   trace_path, report, plots, proposer.backend, proposer.model, proposer.adapter, protocol, g, req, rt,
-                  result)
+                  result, load_seconds, route_seconds, routing)
 
 
 def _write_outputs(out: Path, plant: Plant, req: Requirements, rt: Route, result: DesignResult,

@@ -155,8 +155,12 @@ def design(
     temperature: opt.Temperature = None,
     compact: opt.Compact = None,
     protocol: opt.Protocol = None,
+    route: Optional[str] = typer.Option(None, "--route", metavar="computed|llm",
+                                        help="Route by the class computed from the plant (default for the embedded "
+                                             "model and the rules) or ask the LLM too (default for HTTP models)."),
     trust_router: bool = typer.Option(False, "--trust-router",
-                                      help="Use the LLM's routing even when it disagrees with the computed class."),
+                                      help="Use the LLM's routing even when it disagrees with the computed class "
+                                           "(implies --route llm)."),
     out: Path = typer.Option(Path("design-out"), "--out", parser=out_dir_arg,
                              help="Folder for report.md, trace.jsonl, bode.png, step.png."),
     as_json: bool = typer.Option(False, "--json", help="Print one JSON object at the end (progress goes to stderr)."),
@@ -170,7 +174,7 @@ def design(
         d = run_design(plant, pm=pm, ts=ts, sse=sse, gm=gm, overshoot=overshoot, backend=backend, model=model,
                        adapter=adapter, base_url=base_url, api_key_env=api_key_env, max_iter=max_iter, seed=seed,
                        temperature=temperature, compact=compact, protocol=protocol or "assisted",
-                       trust_router=trust_router, out=out, progress=say)
+                       route=route, trust_router=trust_router, out=out, progress=say)
     except ControlAgentError as exc:
         fail(str(exc))
         return
@@ -186,6 +190,9 @@ def design(
         typer.echo("")
         typer.echo(("SUCCESS: " if d.success else "NOT MET: ") + d.reason)
         typer.echo(f"report: {d.report}   trace: {d.trace}")
+        typer.echo(f"time: design {d.seconds:.2f} s ({d.iterations} iteration(s))"
+                   + (f", model load {d.load_seconds:.2f} s" if d.load_seconds else "")
+                   + (f", routing {d.route_seconds:.2f} s" if d.routing == "llm" else ""))
     raise typer.Exit(0 if d.success else 1)
 
 

@@ -220,8 +220,8 @@ def classify(plant: Plant) -> int:
     return 6
 
 
-def poly_to_str(coeffs: Sequence[float], var: str = "s") -> str:
-    """Readable polynomial, e.g. ``s^2 + 14.2s + 40``."""
+def poly_to_str(coeffs: Sequence[float], var: str = "s", digits: int = 6) -> str:
+    """Readable polynomial, e.g. ``s^2 + 14.2s + 40`` (coefficients in ``digits`` significant digits)."""
     deg = len(coeffs) - 1
     terms: list[str] = []
     for i, c in enumerate(coeffs):
@@ -229,7 +229,7 @@ def poly_to_str(coeffs: Sequence[float], var: str = "s") -> str:
         if c == 0 and deg > 0:
             continue
         mag = abs(c)
-        coef = "" if (mag == 1 and p > 0) else f"{mag:.6g}"
+        coef = "" if (mag == 1 and p > 0) else f"{mag:.{digits}g}"
         power = "" if p == 0 else (var if p == 1 else f"{var}^{p}")
         body = f"{coef}{power}" or "1"
         sign = "-" if c < 0 else "+"

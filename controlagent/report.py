@@ -23,8 +23,8 @@ def _fmt(x: Any, unit: str = "", digits: int = 4) -> str:
     return f"{x:.{digits}g}{unit}"
 
 
-def metrics_table(perf: Any, verdicts: dict[str, Verdict]) -> str:
-    """Readable metrics table: measured value, requirement, verdict."""
+def metric_rows(perf: Any, verdicts: dict[str, Verdict]) -> list[tuple[str, str, str, str]]:
+    """(metric, measured, required, PASS/FAIL or empty) per measured figure, 4 significant digits."""
     rows = [
         ("stable", _fmt(perf.stable), "stability"),
         ("phase margin", _fmt(perf.phase_margin, " deg"), "phase_margin"),
@@ -36,11 +36,17 @@ def metrics_table(perf: Any, verdicts: dict[str, Verdict]) -> str:
         ("rise time (10-90%)", _fmt(perf.rise_time, " s"), None),
         ("steady-state error", _fmt(perf.steadystate_error), "steadystate_error"),
     ]
-    lines = [f"{'metric':<20} {'measured':>18}  {'required':<22} verdict", "-" * 72]
+    out = []
     for label, value, key in rows:
         v = verdicts.get(key) if key else None
-        req = v.required if v else ""
-        verdict = ("PASS" if v.ok else "FAIL") if v else ""
+        out.append((label, value, v.required if v else "", ("PASS" if v.ok else "FAIL") if v else ""))
+    return out
+
+
+def metrics_table(perf: Any, verdicts: dict[str, Verdict]) -> str:
+    """Readable metrics table: measured value, requirement, verdict."""
+    lines = [f"{'metric':<20} {'measured':>18}  {'required':<22} verdict", "-" * 72]
+    for label, value, req, verdict in metric_rows(perf, verdicts):
         lines.append(f"{label:<20} {value:>18}  {req:<22} {verdict}")
     return "\n".join(lines)
 

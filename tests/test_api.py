@@ -112,9 +112,9 @@ def test_delays_and_conversions_back():
 
 def test_public_names_are_stable():
     assert sorted(ca.__all__) == sorted([
-        "PROTOCOLS", "ControlAgentError", "Controller", "ControllerError", "Design", "Evaluation", "Plant",
-        "PlantError", "Requirements", "RequirementsError", "__version__", "as_controller", "as_plant", "design",
-        "evaluate", "loop_shaping", "parse_plant", "requirements"])
+        "PROTOCOLS", "Agent", "ControlAgentError", "Controller", "ControllerError", "Design", "Evaluation", "Plant",
+        "PlantError", "Requirements", "RequirementsError", "__version__", "as_controller", "as_plant", "close",
+        "design", "evaluate", "loop_shaping", "parse_plant", "requirements"])
     assert all(hasattr(ca, name) for name in ca.__all__)
 
 

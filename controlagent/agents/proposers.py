@@ -20,7 +20,7 @@ from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
 
-from controlagent.agents.loop import Answer, DesignContext, LoopOptions
+from controlagent.agents.loop import PROTOCOLS, Answer, DesignContext, LoopOptions
 from controlagent.config import ConfigError, load_config
 
 
@@ -44,6 +44,9 @@ class ChatProposer:
         """Release the model (or the HTTP session)."""
         self.chat_backend.close()
 
+
+#: The protocols each rule runs in: the expert in both, the others are paper-protocol rules.
+RULE_PROTOCOLS: dict[str, tuple[str, ...]] = {"expert": PROTOCOLS, "stepwise": ("paper",), "hand-rule": ("paper",)}
 
 #: Rule proposers by name: the module and function that answer (imported late: the expert is heavy).
 RULES: dict[str, tuple[str, str]] = {
@@ -136,6 +139,8 @@ class ProposerKind:
         Its fixed model id when it has one (a rule set), else None (the backend resolves it).
     build : callable
         ``build(name, seed, **options) -> proposer``.
+    protocols : tuple of str
+        The protocols it runs in (:func:`check_kind_protocol` refuses the others).
     """
 
     name: str
@@ -143,6 +148,12 @@ class ProposerKind:
     local: bool
     model: str | None
     build: Callable[..., Any]
+    protocols: tuple[str, ...] = PROTOCOLS
+
+    @property
+    def llm(self) -> bool:
+        """It answers with a language model (a rule set does not)."""
+        return self.name not in RULES
 
 
 def _build_rule(name: str, seed: int, perturb: float | None = None) -> RuleProposer:
@@ -160,8 +171,22 @@ _ALL = frozenset({"model", "adapter", "base_url", "api_key_env", "n_threads"})
 PROPOSERS: dict[str, ProposerKind] = {k.name: k for k in (
     ProposerKind("llamacpp", frozenset({"model", "adapter", "n_threads"}), True, None, _build_chat),
     ProposerKind("openai", frozenset({"model", "base_url", "api_key_env"}), False, None, _build_chat),
-    *(ProposerKind(name, frozenset({"perturb"}), False, RuleProposer(name).model, _build_rule) for name in RULES),
+    *(ProposerKind(name, frozenset({"perturb"}), False, RuleProposer(name).model, _build_rule, RULE_PROTOCOLS[name])
+      for name in RULES),
 )}
+
+
+def check_kind_protocol(kind: ProposerKind, protocol: str) -> None:
+    """Refuse a proposer kind in a protocol it does not run in.
+
+    >>> check_kind_protocol(PROPOSERS["hand-rule"], "assisted")
+    Traceback (most recent call last):
+    ...
+    controlagent.config.ConfigError: backend 'hand-rule' runs only in the paper protocol, not in 'assisted'
+    """
+    if protocol not in kind.protocols:
+        runs = " and ".join(f"the {p} protocol" for p in kind.protocols)
+        raise ConfigError(f"backend {kind.name!r} runs only in {runs}, not in {protocol!r}")
 
 
 def proposer_kind(backend: str | None = None) -> ProposerKind:

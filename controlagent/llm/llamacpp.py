@@ -208,6 +208,13 @@ class LlamaCppBackend(ChatBackend):
     def _loaded(self) -> _LoadedModel:
         return _load(self._key, self.model.chat_template, self.model.stop, repr(self.model.name))
 
+    def load(self) -> bool:
+        """Load the model now when another backend replaced it; True when it had to load."""
+        with _model_lock:
+            had = _cached is not None and _cached[0] == self._key
+            self._loaded()
+            return not had
+
     @property
     def model_id(self) -> str:
         return self.model.name + (f"+{self.adapter.name}" if self.adapter else "")
