@@ -189,33 +189,43 @@ def compare(run_dirs: Sequence[str | Path], paper: Sequence[str] = ()) -> str:
     return render([load_run(p) for p in run_dirs], paper)
 
 
-def plot_asr(runs: Sequence[RunData], path: Path) -> Path:
-    """Grouped bars of ASR: one group per task type present (and overall), one bar per run."""
-    import matplotlib
+def _paper_reference(run: RunData) -> list[float | None] | None:
+    """The paper's GPT-4o row beside a paper-protocol run: its one-call baseline's, else ControlAgent's.
 
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    None for any run outside the paper protocol (assisted, or without an LLM).
+    """
+    if run.protocol != PAPER:
+        return None
+    name = metrics.PAPER_NAME.get(run.manifest.get("method") or "")
+    if name is None or name == "PIDtune" or name not in metrics.PAPER_ASR:
+        name = "ControlAgent"  # the paper protocol is the experiment of the paper's GPT-4o loop
+    row = metrics.PAPER_ASR[name]
+    return [*row, metrics.paper_overall(row)]
+
+
+def chart_title(runs: Sequence[RunData]) -> str:
+    """``ControlEval ASR per task type: 50 tasks x 1 trial`` (ranges when the runs differ)."""
+    tasks = [len({(r.type, r.id) for r in run.rows}) for run in runs]
+    trials = [len({r.trial for r in run.rows}) for run in runs]
+    t = _range(trials)
+    return (f"ControlEval ASR per task type: {_range(tasks)} tasks x {t} trial{'s' if t != '1' else ''}, "
+            f"{len(runs)} run{'s' if len(runs) != 1 else ''}")
+
+
+def plot_asr(runs: Sequence[RunData], path: Path) -> Path:
+    """ASR per task type present (and overall), one bar per run; GPT-4o marks beside paper-protocol runs."""
+    from controleval.charts import asr_chart, save
 
     tables = [metrics.by_type(r.rows) for r in runs]
     groups = [t for t in COLUMNS if any(t in tab for tab in tables)]
-    width = 0.8 / len(runs)
-    fig, ax = plt.subplots(figsize=(max(6.0, 1.0 + 0.35 * len(groups) * len(runs) + 0.4 * len(groups)), 4.8),
-                           constrained_layout=True)
-    for i, (name, run, tab) in enumerate(zip(run_names(runs), runs, tables)):
-        xs = [g + (i - (len(runs) - 1) / 2) * width for g in range(len(groups))]
-        values = [tab[t].asr if t in tab else None for t in groups]
-        bars = ax.bar(xs, [v or 0.0 for v in values], width * 0.95, label=f"{name} ({run.protocol})")
-        # the value on each bar, so a 0 reads apart from a type the run did not cover (no bar, no label)
-        ax.bar_label(bars, labels=["" if v is None else f"{v:.0f}" for v in values], fontsize=6, padding=1)
-    ax.set_xticks(range(len(groups)), [SHORT.get(t, t).replace(" ", "\n", 1) for t in groups], fontsize=8)
-    ax.set_ylabel("ASR (%)")
-    ax.set_ylim(0, 108)
-    ax.grid(axis="y", alpha=0.3)
-    ax.legend(fontsize=8, loc="upper left", bbox_to_anchor=(1.0, 1.0))
-    ax.set_title("ControlEval ASR per task type")
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return path
+    bars = []
+    for name, run, tab in zip(run_names(runs), runs, tables):
+        ref = _paper_reference(run)
+        bars.append({"label": f"{name} ({run.protocol})", "values": [tab[t].asr if t in tab else None for t in groups],
+                     "reference": [dict(zip(COLUMNS, ref)).get(t) for t in groups] if ref else None})
+    fig = asr_chart(groups, [SHORT.get(t, t) for t in groups], bars, chart_title(runs),
+                    reference_label="paper's GPT-4o (on paper-protocol runs)")
+    return save(fig, path)
 
 
 def write_comparison(run_dirs: Sequence[str | Path], out: str | Path | None = None,

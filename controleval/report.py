@@ -19,7 +19,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Callable, Sequence
 
-from controlagent.outputs import check_out_file, prepare_dir, save_figure, write_text
+from controlagent.outputs import check_out_file, prepare_dir, write_text
 from controleval import metrics
 from controleval.methods import Row
 from controleval.metrics import HEADINGS, OVERALL, Stats
@@ -149,30 +149,14 @@ def _slug(text: str) -> str:
 
 
 def plot_errors(run: RunData, path: Path) -> Path | None:
-    """Mean settling-time and phase-margin errors per iteration, one line per type."""
+    """Mean settling-time and phase-margin errors per iteration, one line per type (coinciding lines merged)."""
     curves = metrics.error_curves(run.path)
     if not curves:
         return None
-    import matplotlib
+    from controleval.charts import errors_chart, save
+    from controleval.compare import SHORT
 
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    fig, axes = plt.subplots(1, 2, figsize=(11, 4), constrained_layout=True)
-    for ax, key, title in zip(axes, ("settling_time_error", "phase_margin_error"),
-                              ("settling-time error (%)", "phase-margin error (%)")):
-        for t, c in curves.items():
-            pts = [(k + 1, v) for k, v in enumerate(c[key]) if v is not None]
-            if pts:
-                ax.plot(*zip(*pts), marker="o", ms=3, label=t)
-        ax.set_xlabel("iteration")
-        ax.set_title(title)
-        ax.grid(alpha=0.3)
-    axes[1].legend(fontsize=7, loc="best")
-    fig.suptitle(f"{run.label}: mean normalised error per iteration")
-    save_figure(fig, path, dpi=110)
-    plt.close(fig)
-    return path
+    return save(errors_chart(run.tagged, {SHORT.get(t, t): c for t, c in curves.items()}), path)
 
 
 def plot_budget(run: RunData, path: Path) -> Path | None:
@@ -180,24 +164,13 @@ def plot_budget(run: RunData, path: Path) -> Path | None:
     curves = metrics.budget_curves(run.rows)
     if not curves:
         return None
-    import matplotlib
+    from controleval.charts import budget_chart, save
+    from controleval.compare import SHORT
 
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    fig, ax = plt.subplots(figsize=(7, 4.5), constrained_layout=True)
-    for t, c in curves.items():
-        ax.plot(range(1, len(c) + 1), c, marker="o", ms=3, label=t,
-                lw=2.5 if t == OVERALL else 1.2, color="black" if t == OVERALL else None)
-    ax.set_xlabel("iteration budget k")
-    ax.set_ylabel("ASR within k iterations (%)")
-    ax.set_ylim(-2, 102)
-    ax.grid(alpha=0.3)
-    ax.legend(fontsize=7, loc="lower right")
-    ax.set_title(f"{run.label}: success vs budget")
-    save_figure(fig, path, dpi=110)
-    plt.close(fig)
-    return path
+    curves = {SHORT.get(t, t): c for t, c in curves.items()}
+    trials = len({row.trial for row in run.rows})
+    tasks = len({(row.type, row.id) for row in run.rows})
+    return save(budget_chart(f"{run.tagged}, {tasks} tasks x {trials} trial(s)", curves, SHORT[OVERALL]), path)
 
 
 def render(runs: Sequence[RunData], plots: dict[str, list[tuple[str, Path]]] | None = None) -> str:
