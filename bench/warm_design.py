@@ -7,7 +7,8 @@ iteration of calls 2 to N (the issue's target: at most 3 s on a quiet machine). 
 prints the 1-minute load average before and after, since a busy machine slows every
 number here.
 
-Run: ``python bench/warm_design.py [--backend llamacpp] [--max-iter N]``. It writes nothing.
+Run: ``python bench/warm_design.py [--backend llamacpp] [--max-iter N] [--threads N]``. It
+writes nothing.
 """
 
 from __future__ import annotations
@@ -34,6 +35,7 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--backend", default="llamacpp")
     parser.add_argument("--max-iter", type=int, default=None, help="iteration budget (default: the agent's)")
+    parser.add_argument("--threads", type=int, default=None, help="llama.cpp threads (default: the physical cores)")
     args = parser.parse_args()
     print(f"load average (1 min) before: {os.getloadavg()[0]:.2f} on {os.cpu_count()} CPUs")
     ca.close()
@@ -42,7 +44,8 @@ def main() -> None:
     loads = 0
     for i, (plant, pm, ts) in enumerate(PLANTS, 1):
         start = time.perf_counter()
-        d = ca.design(plant, pm=pm, ts=ts, protocol="paper", backend=args.backend, max_iter=args.max_iter)
+        d = ca.design(plant, pm=pm, ts=ts, protocol="paper", backend=args.backend, max_iter=args.max_iter,
+                      n_threads=args.threads)
         wall = time.perf_counter() - start
         loads += d.load_seconds > 0
         rows.append((i, plant, d, wall))

@@ -369,6 +369,7 @@ def design(
     compact: bool | None = None,
     route: str | None = None,
     trust_router: bool = False,
+    n_threads: int | None = None,
 ) -> Design:
     """Design a controller with an agent (an LLM or a rule-based engineer), verified by Python.
 
@@ -421,6 +422,10 @@ def design(
     trust_router : bool
         Follow the LLM's routing even when it disagrees with the computed plant class
         (implies ``route="llm"``).
+    n_threads : int, optional
+        CPU threads of the embedded model (default: the config file's ``n_threads``, else
+        the physical cores); on a machine whose cores other processes keep busy, 1 can be
+        several times faster.
 
     Returns
     -------
@@ -450,7 +455,7 @@ def design(
     if out is not None:
         prepare_dir(out, "--out directory")
     agent = cached_agent(backend, protocol, progress, model=model, adapter=adapter, base_url=base_url,
-                         api_key_env=api_key_env)
+                         api_key_env=api_key_env, n_threads=n_threads)
     return agent.design(plant, pm=pm, ts=ts, sse=sse, gm=gm, overshoot=overshoot, max_iter=max_iter, out=out,
                         progress=progress, delay=delay, seed=seed, temperature=temperature, compact=compact,
                         route=route, trust_router=trust_router)

@@ -91,6 +91,10 @@ class Agent:
         shipped adapter (the paper specialist or the assisted agent).
     model, adapter, base_url, api_key_env : str, optional
         Backend options; one the backend cannot use is refused.
+    n_threads : int, optional
+        CPU threads of the embedded model (default: the config file's, else the physical
+        cores). On a machine where other processes keep every core busy, 1 can be several
+        times faster than all of them.
     route : {"computed", "llm"}, optional
         Default routing of :meth:`design` (see :func:`route_mode`).
     trust_router : bool
@@ -115,7 +119,7 @@ class Agent:
 
     def __init__(self, backend: str | None = None, *, protocol: str = "assisted", model: str | None = None,
                  adapter: str | None = None, base_url: str | None = None, api_key_env: str | None = None,
-                 route: str | None = None, trust_router: bool = False,
+                 n_threads: int | None = None, route: str | None = None, trust_router: bool = False,
                  progress: Callable[[str], Any] | None = None) -> None:
         check_protocol(protocol)
         self.kind = proposer_kind(backend)
@@ -129,7 +133,7 @@ class Agent:
             adapter = protocol_adapter(self.kind.name, model, adapter, protocol)
         start = time.perf_counter()
         self._proposer: Any = make_proposer(self.kind.name, on_load=progress, model=model, adapter=adapter,
-                                            base_url=base_url, api_key_env=api_key_env)
+                                            base_url=base_url, api_key_env=api_key_env, n_threads=n_threads)
         self.load_seconds = time.perf_counter() - start
         self._unreported_load = self.load_seconds  # the next design reports it
         self._closed = False
