@@ -354,7 +354,7 @@ def design(
     sse: float | None = None,
     gm: float | None = None,
     overshoot: float | None = None,
-    protocol: str = "assisted",
+    protocol: str | None = None,
     backend: str | None = None,
     model: str | None = None,
     adapter: str | None = None,
@@ -387,10 +387,11 @@ def design(
         The 2% settling-time window ``(min, max)`` in seconds, or ``"min:max"``.
     sse, gm, overshoot : float, optional
         Maximum unit-step steady-state error, minimum gain margin (dB), maximum overshoot (%).
-    protocol : {"assisted", "paper"}
+    protocol : {"assisted", "paper"}, optional
         ``"assisted"`` shows the agent Python's candidate designs; ``"paper"`` does not:
         the model writes every number (``docs/protocols.md``), and the embedded model runs
-        the paper specialist unless ``adapter`` says otherwise.
+        the paper specialist unless ``adapter`` says otherwise. Default: ``"assisted"``,
+        or ``"paper"`` for a backend that runs only there.
     backend : str, optional
         Who designs; default: the config file's, else ``"llamacpp"``:
 
@@ -444,8 +445,10 @@ def design(
     """
     from controlagent.llm.base import check_sampling
     from controlagent.outputs import prepare_dir
-    from controlagent.session import cached_agent
+    from controlagent.agents.proposers import proposer_kind
+    from controlagent.session import cached_agent, default_protocol
 
+    protocol = default_protocol(proposer_kind(backend)) if protocol is None else protocol
     as_plant(plant, delay=delay)  # everything the caller typed is checked before a model loads
     requirements(pm, ts, sse, gm, overshoot)
     check_protocol(protocol)

@@ -173,7 +173,7 @@ def design(
     try:
         d = run_design(plant, pm=pm, ts=ts, sse=sse, gm=gm, overshoot=overshoot, backend=backend, model=model,
                        adapter=adapter, base_url=base_url, api_key_env=api_key_env, max_iter=max_iter, seed=seed,
-                       temperature=temperature, compact=compact, protocol=protocol or "assisted",
+                       temperature=temperature, compact=compact, protocol=protocol,
                        route=route, trust_router=trust_router, out=out, progress=say)
     except ControlAgentError as exc:
         fail(str(exc))
@@ -191,7 +191,7 @@ def design(
         typer.echo(("SUCCESS: " if d.success else "NOT MET: ") + d.reason)
         typer.echo(f"report: {d.report}   trace: {d.trace}")
         typer.echo(f"time: design {d.seconds:.2f} s ({d.iterations} iteration(s))"
-                   + (f", model load {d.load_seconds:.2f} s" if d.load_seconds else "")
+                   + (f", model load {d.load_seconds:.2f} s" if d.load_seconds >= 0.005 else "")
                    + (f", routing {d.route_seconds:.2f} s" if d.routing == "llm" else ""))
     raise typer.Exit(0 if d.success else 1)
 

@@ -62,6 +62,16 @@ def route_mode(kind: ProposerKind, route: str | None, trust_router: bool = False
     return route
 
 
+def default_protocol(kind: ProposerKind) -> str:
+    """The protocol a design with ``kind`` runs in when none is named: assisted, unless it runs only in paper.
+
+    >>> from controlagent.agents.proposers import PROPOSERS
+    >>> default_protocol(PROPOSERS["llamacpp"]), default_protocol(PROPOSERS["hand-rule"])
+    ('assisted', 'paper')
+    """
+    return "assisted" if "assisted" in kind.protocols else kind.protocols[0]
+
+
 def _file_identity(*paths: str | Path | None) -> tuple[Any, ...]:
     """(path, size, mtime) of each file: a changed model or adapter file is a different key."""
     out = []
@@ -86,9 +96,10 @@ class Agent:
         ``"llamacpp"`` (the embedded model), ``"openai"``, ``"expert"``, ``"stepwise"``,
         ``"hand-rule"`` or a registered plugin; default: the config file's, else
         ``"llamacpp"``. ``stepwise`` and ``hand-rule`` run only in the paper protocol.
-    protocol : {"assisted", "paper"}
+    protocol : {"assisted", "paper"}, optional
         The experiment (``docs/protocols.md``); on the embedded model it also picks the
-        shipped adapter (the paper specialist or the assisted agent).
+        shipped adapter (the paper specialist or the assisted agent). Default: assisted,
+        or paper for a backend that runs only there (:func:`default_protocol`).
     model, adapter, base_url, api_key_env : str, optional
         Backend options; one the backend cannot use is refused.
     n_threads : int, optional
@@ -117,12 +128,13 @@ class Agent:
     (True, 'paper', 1)
     """
 
-    def __init__(self, backend: str | None = None, *, protocol: str = "assisted", model: str | None = None,
+    def __init__(self, backend: str | None = None, *, protocol: str | None = None, model: str | None = None,
                  adapter: str | None = None, base_url: str | None = None, api_key_env: str | None = None,
                  n_threads: int | None = None, route: str | None = None, trust_router: bool = False,
                  progress: Callable[[str], Any] | None = None) -> None:
-        check_protocol(protocol)
         self.kind = proposer_kind(backend)
+        protocol = default_protocol(self.kind) if protocol is None else protocol
+        check_protocol(protocol)
         check_kind_protocol(self.kind, protocol)
         self.protocol = protocol
         self.route = route_mode(self.kind, route, trust_router)

@@ -62,9 +62,14 @@ def test_design_refuses_what_a_backend_cannot_do(kwargs, message):
         ca.design("5/(s+2)", pm=60, ts=(0.5, 3), **kwargs)
 
 
-def test_rule_backends_run_in_their_protocols():
+def test_rule_backends_run_in_their_protocols(tmp_path):
     for backend in ("stepwise", "hand-rule"):
         assert ca.design("5/(s+2)", pm=60, ts=(0.5, 3), backend=backend, protocol="paper").iterations >= 1
+        assert ca.design("5/(s+2)", pm=60, ts=(0.5, 3), backend=backend).protocol == "paper"  # their only one
+    assert ca.design("5/(s+2)", pm=60, ts=(0.5, 3), backend="expert").protocol == "assisted"
+    res = runner.invoke(app, ["design", "5/(s+2)", "--pm", "60", "--ts", "0.5:3", "--backend", "hand-rule", "--json",
+                              "--out", str(tmp_path)])
+    assert res.exit_code in (0, 1) and json.loads(res.stdout[res.stdout.index("{"):])["protocol"] == "paper"
 
 
 def test_help_names_every_backend():
