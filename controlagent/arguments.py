@@ -105,7 +105,7 @@ def design_arguments(options: dict[str, Any]) -> dict[str, Any]:
         out["max_iter"] = whole("max_iter", options["max_iter"], 1, MAX_ITERATIONS)
     for key in ("backend", "model", "adapter", "base_url", "api_key_env"):
         out[key] = name(key, options.get(key))
-    if not isinstance(options.get("protocol", "assisted"), str):
+    if options.get("protocol") is not None and not isinstance(options["protocol"], str):
         raise ArgumentError(f"protocol must be a string, got {type(options['protocol']).__name__}")
     for key in ("trust_router",):
         if not isinstance(options.get(key, False), bool):
