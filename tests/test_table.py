@@ -137,9 +137,11 @@ def test_dataset_skips_answers_marked_not_to_teach(tmp_path) -> None:
     from controlagent.finetune.data import examples_from_trace
 
     trace = tmp_path / "t.jsonl"
+    req = Requirements(71.54, 1.5, 2.0, 1e-4)
     with TraceWriter(trace) as tw:
-        run_design(DEMO, Requirements(71.54, 1.5, 2.0, 1e-4), ExpertProposer(perturb=1.0, seed=3), AGENTS[1],
-                   LoopOptions(compact=True), trace=tw)
+        # what the task was (as `controlagent design` records it), so the data builder can verify the success
+        tw.write("route", task=None, plant=DEMO.to_dict(), requirements=req.to_dict())
+        run_design(DEMO, req, ExpertProposer(perturb=1.0, seed=3), AGENTS[1], LoopOptions(compact=True), trace=tw)
     records = [r for r in read_trace(trace) if r["kind"] == "iteration"]
     examples = examples_from_trace(trace)
     assert len(examples) == len(records) - 1

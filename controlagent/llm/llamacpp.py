@@ -20,7 +20,7 @@ from typing import Any
 from controlagent.llm.base import ChatBackend, ChatDefaults, ChatRequest, Completion, TraceSink
 from controlagent.llm.errors import BackendError, SchemaError
 from controlagent.llm.grammar import schema_to_gbnf
-from controlagent.llm.runtime import import_llama_cpp, model_loading, physical_cores
+from controlagent.llm.runtime import free_cores, import_llama_cpp, model_loading
 from controlagent.llm.schema import JsonSchema
 from controlagent.llm.templates import ChatTemplate
 from controlagent.config import check_adapter_scale
@@ -162,7 +162,8 @@ class LlamaCppBackend(ChatBackend):
     n_ctx
         Context length in tokens (capped at the model's trained context).
     n_threads
-        CPU threads; None uses the physical cores.
+        CPU threads; None uses the physical cores that are not already busy
+        (:func:`controlagent.llm.runtime.free_cores`).
     registry
         Registry to resolve names in; None loads the shipped and user registries.
     defaults, trace
@@ -198,7 +199,7 @@ class LlamaCppBackend(ChatBackend):
             adapter=str(self.adapter.path) if self.adapter else None,
             adapter_scale=float(adapter_scale),
             n_ctx=int(n_ctx),
-            n_threads=n_threads or physical_cores(),
+            n_threads=n_threads or free_cores(),
         )
         self._loaded()  # load now, so a broken file fails here and not mid-run
 
