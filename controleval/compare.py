@@ -151,6 +151,8 @@ def render(runs: Sequence[RunData], paper: Sequence[str] = (), chart: Path | Non
     names = [f"{n} [{r.protocol}]" for n, r in zip(run_names(runs), runs)]
     warnings = differences(runs) if warnings is None else warnings
     shown, wanted = _references(runs, paper)
+    if not _controleval_only(runs):
+        shown = []  # the paper has no rows for the engineering suite's families, nor an overall over them
     refs = {n: dict(zip(COLUMNS, [*metrics.PAPER_ASR[n], metrics.paper_overall(metrics.PAPER_ASR[n])]))
             for n in shown}
     tables = [metrics.by_type(r.rows) for r in runs]
@@ -190,12 +192,18 @@ def compare(run_dirs: Sequence[str | Path], paper: Sequence[str] = ()) -> str:
     return render([load_run(p) for p in run_dirs], paper)
 
 
+def _controleval_only(runs: Sequence[RunData]) -> bool:
+    """Whether every row is of one of ControlEval's ten types (where the paper's rows apply)."""
+    return all(r.type in TASK_TYPES for run in runs for r in run.rows)
+
+
 def _paper_reference(run: RunData) -> list[float | None] | None:
     """The paper's GPT-4o row beside a paper-protocol run: its one-call baseline's, else ControlAgent's.
 
-    None for any run outside the paper protocol (assisted, or without an LLM).
+    None for any run outside the paper protocol (assisted, or without an LLM), and for a run
+    with task types the paper does not have (the engineering suite).
     """
-    if run.protocol != PAPER:
+    if run.protocol != PAPER or not _controleval_only([run]):
         return None
     name = metrics.PAPER_NAME.get(run.manifest.get("method") or "")
     if name is None or name == "PIDtune" or name not in metrics.PAPER_ASR:

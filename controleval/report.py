@@ -117,6 +117,9 @@ def reference_note(runs: Sequence[RunData], shown: Sequence[str], wanted: Sequen
     left = [n for n in wanted if n not in shown]
     if not left:
         return ""
+    if any(r.type not in TASK_TYPES for run in runs for r in run.rows):
+        return (f"The paper's rows ({', '.join(left)}) are left out: these runs hold task types the paper has no "
+                "numbers for (the engineering suite's families).")
     return (f"The paper's rows ({', '.join(left)}) are left out: none of these runs used the paper protocol "
             "(the model writes every design number, no design table in the prompt).")
 
