@@ -133,34 +133,51 @@ def step_data(plant: Plant, controller: Controller, perf: Performance, req: Requ
               pade_order: int = 5, t: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
     """Closed-loop unit step response ``(t, y)``; an unstable loop's is drawn until it has clearly diverged.
 
-    A delay is replaced by its Padé model of ``pade_order``. Without ``t`` the horizon
-    covers the settling time and the required window (stable) or about five growth
-    time constants (unstable).
+    A delayed loop is simulated with its exact delay (:mod:`controlagent.delayed`, the
+    simulation its time figures come from); the Padé model of ``pade_order`` only sizes
+    the horizon of an unstable one. Without ``t`` the horizon covers the settling time
+    and the required window (stable) or about five growth time constants (unstable).
     """
     resp = step_response(plant, controller, pade_order)
-    if resp is not None:
-        if t is None:
+    num, char, _ = closed_loop(plant, controller, pade_order)
+    if t is None:
+        if perf.stable:
             ts = perf.settling_time or 0.0
             t_end = max(ts * 1.6, (req.settling_time_max * 1.2) if req else 0.0, 1e-9)
-            if t_end <= 1e-9:
-                t_end = 10.0
-            t = np.linspace(0, t_end, 2000)
-        return np.asarray(t, float), np.asarray(resp(t), float)
+            t = np.linspace(0, t_end if t_end > 1e-9 else 10.0, 2000)
+        else:
+            poles = np.roots(char) if len(char) > 1 else np.array([])
+            grow = max((p.real for p in poles), default=0.0)
+            freq = max((abs(p.imag) for p in poles), default=1.0) or 1.0
+            t_end = 5.0 / grow if grow > 1e-9 else 20 * math.pi / freq
+            t = np.linspace(0, min(max(t_end, 1e-6), 1e6), 2000)
+    t = np.asarray(t, float)
+    if plant.delay > 0:
+        exact = _exact_delayed(plant, controller, float(t[-1]))
+        if exact is not None:
+            return t, np.interp(t, *exact)
+    if resp is not None:
+        return t, np.asarray(resp(t), float)
     from scipy import signal
 
-    num, char, _ = closed_loop(plant, controller, pade_order)
-    poles = np.roots(char) if len(char) > 1 else np.array([])
-    if t is None:
-        grow = max((p.real for p in poles), default=0.0)
-        if grow > 1e-9:
-            t_end = 5.0 / grow
-        else:
-            freq = max((abs(p.imag) for p in poles), default=1.0) or 1.0
-            t_end = 20 * math.pi / freq
-        t = np.linspace(0, min(max(t_end, 1e-6), 1e6), 2000)
-    t = np.asarray(t, float)
     _, y = signal.step((num, char), T=t)
     return t, np.asarray(y, float)
+
+
+def _exact_delayed(plant: Plant, controller: Controller, t_end: float) -> tuple[np.ndarray, np.ndarray] | None:
+    """The exact-delay step response up to ``t_end`` (at most 20,000 delay intervals), or None."""
+    from controlagent.delayed import simulate
+
+    blocks = int(min(20_000, math.ceil(t_end / plant.delay) + 1))
+    try:
+        ts, ys = simulate(np.asarray(plant.num, float), np.asarray(plant.den, float), np.asarray(controller.num, float),
+                          np.asarray(controller.den, float), plant.delay, blocks, 40)
+    except (ValueError, np.linalg.LinAlgError, ArithmeticError):
+        return None
+    if not np.all(np.isfinite(ys)):
+        keep = np.isfinite(ys)
+        ts, ys = ts[keep], ys[keep]
+    return (ts, ys) if ts.size > 1 else None
 
 
 def step_figure(plant: Plant, controller: Controller, perf: Performance, req: Requirements | None = None,
@@ -168,8 +185,8 @@ def step_figure(plant: Plant, controller: Controller, perf: Performance, req: Re
     """Closed-loop unit step response with the ±2% band, Ts and the required window (PASS/FAIL in the title)."""
     fig = PlotFigure(figsize=(7.5, 4.2))
     ax = fig.subplots()
-    label = "y(t)" + (f" (Padé {pade_order} delay model)" if plant.delay else "")
-    stable = step_response(plant, controller, pade_order) is not None
+    label = "y(t)" + (" (exact delay)" if plant.delay else "")
+    stable = perf.stable
     try:
         t, y = step_data(plant, controller, perf, req, pade_order)
     except (ValueError, np.linalg.LinAlgError, ArithmeticError):
@@ -187,7 +204,8 @@ def step_figure(plant: Plant, controller: Controller, perf: Performance, req: Re
         title += ": FAIL (unstable)"
         title_color = FAIL_COLOR
     else:
-        y_ss = float(step_response(plant, controller, pade_order).final_value)  # type: ignore[union-attr]
+        resp = step_response(plant, controller, pade_order)
+        y_ss = float(resp.final_value) if resp is not None else float(y[-1]) if y is not None else 1.0
         ax.plot(t, y, color="tab:blue", label=label)
         ax.axhspan(y_ss * (1 - SETTLING_BAND), y_ss * (1 + SETTLING_BAND), color=PASS_COLOR, alpha=0.15,
                    label="±2% band")
