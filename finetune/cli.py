@@ -91,6 +91,7 @@ def collect_command(
 
     ``finetune data`` then keeps the trajectories Python verified, the shortest per task.
     """
+    from controleval.cli import parse_types
     from controleval.methods import RunConfig
     from controlagent.finetune.data import run_agent
 
@@ -100,7 +101,7 @@ def collect_command(
         _fail(ValueError(f"--seeds must be comma-separated integers, got {seeds!r}"))
         return
     try:
-        chosen = [t.strip() for t in types.split(",") if t.strip()] if types else None
+        chosen = parse_types(types)
         config = RunConfig("controlagent", backend=backend, model=model, adapter=adapter, base_url=base_url,
                            api_key_env=api_key_env, temperature=temperature, protocol=protocol,
                            compact=(backend or "llamacpp") == "llamacpp" if compact is None else compact,
