@@ -123,9 +123,12 @@ def content_key(plant: Mapping[str, Any], requirements: Mapping[str, Any]) -> st
     Two tasks with the same key pose the same design problem, whatever file or type they
     came from; the fine-tuning data uses it to keep evaluation tasks out of training.
 
-    >>> content_key({"num": [1], "den": [1, 2], "delay": 0}, {"phase_margin_min": 60,
-    ...     "settling_time_min": 0.5, "settling_time_max": 3})[:12]
-    '4a5b0f0ac3c5'
+    >>> req = {"phase_margin_min": 60, "settling_time_min": 0.5, "settling_time_max": 3}
+    >>> a = content_key({"num": [1], "den": [1, 2], "delay": 0}, req)
+    >>> a == content_key({"num": [1.0], "den": [1.0, 2.0], "delay": 0.0}, {**req, "phase_margin_min": 60.0})
+    True
+    >>> a == content_key({"num": [1], "den": [1, 2.5], "delay": 0}, req), len(a)
+    (False, 64)
     """
     def six(values: Any) -> list[str]:
         return [f"{float(v):.6g}" for v in values]

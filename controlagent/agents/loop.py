@@ -239,7 +239,9 @@ REPEAT_TOLERANCE = 5e-3
 def repeats(parsed: Any, attempts: Sequence[Attempt]) -> int | None:
     """The 1-based memory line whose knobs an answer repeats, or None.
 
-    >>> a = Attempt([4.5, 3.0])
+    >>> from controlagent.plant import parse_plant
+    >>> g = parse_plant("5/(s+2)")
+    >>> a = Attempt([4.5, 3.0], evaluate(g, loop_shaping(g, 4.5, 3.0)))
     >>> repeats({"parameter": [4.5, 3]}, [Attempt([2.0, 3.0]), a]), repeats({"parameter": [4.8, 3]}, [a])
     (2, None)
     """
