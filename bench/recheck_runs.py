@@ -146,7 +146,8 @@ def main(argv: list[str] | None = None) -> int:
                            f"Ts {r.metrics.get('settling_time')} s; independent {what}")
         total_bad += len(bad)
         print(f"{run}: {len(rows)} successes re-checked, {len(bad)} false accept(s)")
-        print("\n".join(bad)) if bad else None
+        if bad:
+            print("\n".join(bad))
     print(json.dumps({"false_accepts": total_bad}))
     return 1 if total_bad else 0
 

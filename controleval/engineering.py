@@ -26,6 +26,7 @@ from typing import TYPE_CHECKING, Any, Callable
 
 import numpy as np
 
+from controlagent.errors import ControlAgentError
 from controlagent.plant import Plant, parse_plant
 from controlagent.requirements import Requirements
 from controleval.tasks import ENGINEERING_TYPES
@@ -300,7 +301,7 @@ def training_tasks(seed: int, n: int = 20, families: tuple[str, ...] | None = No
             try:
                 plant = scaled(num, den, delay, scale)
                 req = Requirements(pm, lo, hi, 1e-4)
-            except Exception:  # noqa: BLE001 - a draw outside the input limits is redrawn
+            except (ControlAgentError, ValueError, ArithmeticError):  # a draw outside the input limits is redrawn
                 continue
             witness = find_witness(plant, req, seed=int(rng.integers(2**31)), tries=200)
             if witness is None:

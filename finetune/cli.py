@@ -7,7 +7,7 @@ from __future__ import annotations
 
 import json
 from pathlib import Path
-from typing import List, Optional
+from typing import List, NoReturn, Optional
 
 import typer
 
@@ -18,9 +18,17 @@ finetune_app = typer.Typer(help="Fine-tune small local models with LoRA on the e
                            no_args_is_help=True)
 
 
-def _fail(exc: Exception) -> None:
+def _fail(exc: Exception) -> NoReturn:
     typer.echo(f"error: {exc}", err=True)
     raise typer.Exit(2)
+
+
+def _seeds(text: str) -> list[int]:
+    """``--seeds 1000,1001`` as integers (exit 2 with one line otherwise)."""
+    try:
+        return [int(x) for x in text.split(",") if x.strip()]
+    except ValueError:
+        _fail(ValueError(f"--seeds must be comma-separated integers, got {text!r}"))
 
 
 @finetune_app.command("teacher")
@@ -45,11 +53,7 @@ def teacher_command(
     """Run a rule-based teacher on generated tasks and keep its design traces."""
     from controlagent.finetune.data import run_teacher
 
-    try:
-        seed_list = [int(x) for x in seeds.split(",") if x.strip()]
-    except ValueError:
-        _fail(ValueError(f"--seeds must be comma-separated integers, got {seeds!r}"))
-        return
+    seed_list = _seeds(seeds)
     try:
         from controleval.cli import parse_types
 
@@ -95,11 +99,7 @@ def collect_command(
     from controleval.methods import RunConfig
     from controlagent.finetune.data import run_agent
 
-    try:
-        seed_list = [int(x) for x in seeds.split(",") if x.strip()]
-    except ValueError:
-        _fail(ValueError(f"--seeds must be comma-separated integers, got {seeds!r}"))
-        return
+    seed_list = _seeds(seeds)
     try:
         chosen = parse_types(types)
         config = RunConfig("controlagent", backend=backend, model=model, adapter=adapter, base_url=base_url,

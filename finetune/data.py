@@ -56,8 +56,6 @@ def training_task_set(seed: int, n: int | None = None, types: Sequence[str] | No
     from controleval.generate import TASKS_PER_TYPE, generate
     from controleval.higher_order import training_tasks
 
-    if seed in (EVAL_SEED,) or seed < 0:
-        raise FinetuneError(f"seed {seed} is the evaluation set (or negative); train on other seeds, e.g. 1000+")
     tasks = generate(seed, n or TASKS_PER_TYPE)
     if types is None or "higher_order" in types:
         tasks["higher_order"] = training_tasks(seed, min(n or TASKS_PER_TYPE, limit or TASKS_PER_TYPE))
@@ -68,6 +66,17 @@ def training_task_set(seed: int, n: int | None = None, types: Sequence[str] | No
         if wanted:
             tasks.update(engineering_tasks(seed, min(engineering, limit or engineering), wanted))
     return tasks
+
+
+def check_training_seeds(seeds: Sequence[int]) -> None:
+    """Refuse no seeds, a negative one, or the evaluation set's, before any work starts."""
+    from controleval.runner import BUILTIN_SEED
+
+    if not seeds:
+        raise FinetuneError("give at least one seed")
+    bad = [s for s in seeds if s in (EVAL_SEED, BUILTIN_SEED) or s < 0]
+    if bad:
+        raise FinetuneError(f"seed {bad[0]} is the evaluation set (or negative); train on other seeds, e.g. 1000+")
 
 
 def run_agent(seeds: Sequence[int], out: str | Path, config: Any, *, types: Sequence[str] | None = None,
@@ -82,8 +91,7 @@ def run_agent(seeds: Sequence[int], out: str | Path, config: Any, *, types: Sequ
     """
     from controleval.runner import TaskSet, run
 
-    if not seeds:
-        raise FinetuneError("give at least one seed")
+    check_training_seeds(seeds)
     stream = sys.stderr if progress is True else (progress or None)
     dirs = []
     for seed in dict.fromkeys(seeds):
@@ -120,13 +128,9 @@ def run_teacher(seeds: Sequence[int], out: str | Path, *, compact: bool = True, 
     family per seed (:func:`training_task_set`).
     """
     from controleval.methods import RunConfig
-    from controleval.runner import BUILTIN_SEED, TaskSet, run, select_tasks
+    from controleval.runner import TaskSet, run, select_tasks
 
-    if not seeds:
-        raise FinetuneError("give at least one seed")
-    bad = [s for s in seeds if s in (EVAL_SEED, BUILTIN_SEED) or s < 0]
-    if bad:
-        raise FinetuneError(f"seed {bad[0]} is the evaluation set (or negative); train on other seeds, e.g. 1000+")
+    check_training_seeds(seeds)
     if not 0.0 <= perturb <= 1.0:
         raise FinetuneError(f"--perturb must be in [0, 1], got {perturb}")
     stream = sys.stderr if progress is True else (progress or None)
@@ -298,7 +302,7 @@ def evaluation_keys() -> dict[str, str]:
     return out
 
 
-def check_contamination(trajectories: Iterable[Trajectory], files: Sequence[Path]) -> None:
+def check_contamination(trajectories: Iterable[Trajectory]) -> None:
     """Refuse traces of evaluation tasks (matched by plant and requirements, not by name)."""
     held = evaluation_keys()
     for t in trajectories:
@@ -378,7 +382,7 @@ def build_dataset(run_dirs: Sequence[str | Path], out: str | Path, *, include_fa
         raise FinetuneError(f"--keep must be 'shortest' or 'all', got {keep!r}")
     files = trace_files(run_dirs)
     finished = [t for t in map(trajectory_from_trace, files) if t is not None]
-    check_contamination(finished, files)
+    check_contamination(finished)
     good = [t for t in finished if t.verified or include_failed]
     kept = shortest(good) if keep == "shortest" else good
     raw = [ex for t in kept for ex in t.examples]
@@ -386,7 +390,7 @@ def build_dataset(run_dirs: Sequence[str | Path], out: str | Path, *, include_fa
     if not examples:
         raise FinetuneError("no usable examples in the traces (no successful, verified trajectory?)")
     train, val = split_by_task(examples, validation, seed)
-    _save(examples_to_dataset(train, val), out)
+    examples_to_dataset(train, val).save_to_disk(str(out))
     stats = {
         "teacher_seeds": teacher_seeds(run_dirs), "protocols": teacher_protocols(run_dirs),
         "trace_files": len(files), "trajectories": {"finished": len(finished), "verified": sum(t.verified for t in finished),
@@ -405,7 +409,7 @@ def _per_source(run_dirs: Sequence[str | Path], kept: Sequence[Trajectory]) -> d
     out: dict[str, dict[str, Any]] = {}
     for d in run_dirs:
         root = Path(d).resolve()
-        manifests = [m for m in _manifests([d])]
+        manifests = list(_manifests([d]))
         out[str(root)] = {
             "agents": sorted({json.dumps({k: m.get(k) for k in ("method", "backend", "model", "adapter", "protocol")},
                                          sort_keys=True) for m in manifests}),
@@ -428,6 +432,3 @@ def examples_to_dataset(train: Sequence[Example], val: Sequence[Example]) -> Any
         for name, part in (("train", train), ("validation", val)) if part  # an empty split cannot be reloaded
     })
 
-
-def _save(dd: Any, out: str | Path) -> None:
-    dd.save_to_disk(str(out))
