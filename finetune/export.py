@@ -69,6 +69,48 @@ def lora_tensors(checkpoint: Path) -> tuple[dict[str, Any], dict[str, Any], dict
     return out, config, meta
 
 
+def unpermute_rows(w: Any, n_head: int, n_head_kv: int | None = None) -> Any:
+    """The inverse of :func:`permute_rows` (GGUF row order back to Hugging Face's)."""
+    if n_head_kv is not None and n_head != n_head_kv:
+        n_head = n_head_kv
+    return (w.reshape(n_head, w.shape[0] // n_head // 2, 2, *w.shape[1:]).swapaxes(1, 2).reshape(w.shape))
+
+
+def adapter_state(adapter: str | Path, arch: dict[str, Any]) -> tuple[dict[str, Any], float]:
+    """The peft state dict (float32 numpy) and ``lora_alpha`` of a GGUF LoRA adapter file.
+
+    The inverse of :func:`lora_tensors`: a shipped adapter becomes the starting point of
+    the next round of training (a recipe's ``init_adapter``). ``arch`` is a checkpoint
+    meta's ``architecture`` (heads, for the Q/K row order).
+    """
+    import gguf
+    import numpy as np
+
+    try:
+        reader = gguf.GGUFReader(str(adapter))
+    except (OSError, ValueError) as exc:
+        raise FinetuneError(f"cannot read {adapter} as a GGUF adapter: {exc}") from None
+    field = reader.get_field("adapter.lora.alpha")
+    if field is None or reader.get_field("adapter.type") is None:
+        raise FinetuneError(f"{adapter} is not a GGUF LoRA adapter (no adapter.lora.alpha)")
+    alpha = float(field.parts[field.data[0]][0])
+    back = {v: k for k, v in MODULES.items()}
+    permute = arch.get("model_type") in ("llama", "mistral")
+    state: dict[str, Any] = {}
+    for t in reader.tensors:
+        m = re.fullmatch(r"blk\.(\d+)\.(\w+)\.weight\.lora_([ab])", t.name)
+        if not m or m.group(2) not in back:
+            raise FinetuneError(f"unexpected tensor {t.name!r} in {adapter}")
+        module, ab = back[m.group(2)], m.group(3).upper()
+        value = np.array(t.data, dtype=np.float32).reshape([int(n) for n in reversed(t.shape)])
+        if ab == "B" and permute and module == "self_attn.q_proj":
+            value = unpermute_rows(value, arch["n_head"], arch["n_head"])
+        elif ab == "B" and permute and module == "self_attn.k_proj":
+            value = unpermute_rows(value, arch["n_head"], arch["n_head_kv"])
+        state[f"base_model.model.model.layers.{m.group(1)}.{module}.lora_{ab}.weight"] = value
+    return state, alpha
+
+
 def export(checkpoint: str | Path, out: str | Path, dtype: str = "f16") -> Path:
     """Write the GGUF adapter (tensors in ``f16``, the default, or ``f32``); returns its path."""
     import gguf

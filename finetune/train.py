@@ -65,6 +65,7 @@ class Recipe:
     limit: int = 0  # first N training examples only (0: all)
     val_split: str = "validation"  # loss reported at each checkpoint and at the end ("": none)
     val_limit: int = 0  # first N validation examples only (0: all)
+    init_adapter: str = ""  # a GGUF LoRA adapter (registry name or file) to start from, not zeros
 
     @classmethod
     def load(cls, path: str | Path) -> "Recipe":
@@ -88,8 +89,10 @@ class Recipe:
             raise FinetuneError(f"{path}: unknown recipe key(s) {', '.join(unknown)}")
         recipe = cls(**flat)
         recipe.check(str(path))
-        for key in ("dataset", "out"):
+        for key in ("dataset", "out", "init_adapter"):
             value = getattr(recipe, key)
+            if key == "init_adapter" and not value.endswith(".gguf"):
+                continue  # a registry name, not a path
             if value and not Path(value).expanduser().is_absolute():
                 setattr(recipe, key, str((path.parent / value).resolve()))
         return recipe
@@ -100,7 +103,7 @@ class Recipe:
         def bad(key: str, what: str) -> None:
             raise FinetuneError(f"{where}: {key} must be {what}, got {getattr(self, key)!r}")
 
-        for key in ("base", "dataset", "out", "split", "val_split", "decay"):
+        for key in ("base", "dataset", "out", "split", "val_split", "decay", "init_adapter"):
             if not isinstance(getattr(self, key), str):
                 bad(key, "a string")
         if self.decay not in ("constant", "linear"):
@@ -311,6 +314,53 @@ def dataset_summary(path: str) -> dict[str, Any]:
             "examples": {k: (stats.get(k) or {}).get("examples") for k in ("train", "validation")}}
 
 
+def _init_file(recipe: Recipe) -> Path | None:
+    """The GGUF file of ``recipe.init_adapter``: a registered adapter's name or a path."""
+    if not recipe.init_adapter:
+        return None
+    path = Path(recipe.init_adapter).expanduser()
+    if path.suffix == ".gguf" or path.is_file():
+        if not path.is_file():
+            raise FinetuneError(f"init_adapter {recipe.init_adapter!r}: no such file")
+        return path
+    from controlagent.models import resolve_model
+
+    return Path(resolve_model(recipe.init_adapter).path)
+
+
+def _init_record(recipe: Recipe) -> dict[str, Any] | None:
+    """Which adapter a run started from (name and sha256), for the provenance."""
+    from controlagent.models import sha256_file
+
+    path = _init_file(recipe)
+    return {"adapter": recipe.init_adapter, "sha256": sha256_file(path)} if path else None
+
+
+def initialise(model: Any, recipe: Recipe) -> None:
+    """Load ``recipe.init_adapter``'s weights into the fresh LoRA ``model`` (rank and alpha must match)."""
+    import torch
+    from peft import set_peft_model_state_dict
+
+    from controlagent.finetune.export import adapter_state
+
+    path = _init_file(recipe)
+    if path is None:
+        return
+    cfg = model.config
+    arch = {"n_head": cfg.num_attention_heads, "n_head_kv": cfg.num_key_value_heads, "model_type": cfg.model_type}
+    state, alpha = adapter_state(path, arch)
+    ranks = {v.shape[0] for k, v in state.items() if ".lora_A." in k}
+    if ranks != {recipe.r} or abs(alpha - recipe.alpha) > 1e-6:
+        raise FinetuneError(f"init_adapter {recipe.init_adapter!r} has r={sorted(ranks)} alpha={alpha:g}; "
+                            f"the recipe says r={recipe.r} alpha={recipe.alpha:g}")
+    own = {k.replace(".default", "") for k in model.state_dict() if ".lora_" in k}
+    if set(state) != own:
+        missing = sorted(own - set(state))[:2] or sorted(set(state) - own)[:2]
+        raise FinetuneError(f"init_adapter {recipe.init_adapter!r} does not match the recipe's "
+                            f"target_modules (e.g. {', '.join(missing)})")
+    set_peft_model_state_dict(model, {k: torch.from_numpy(v) for k, v in state.items()})
+
+
 def _meta(recipe: Recipe, resolved: Any, model: Any, step: int, history: History) -> dict[str, Any]:
     from controlagent.models import sha256_file
 
@@ -321,6 +371,7 @@ def _meta(recipe: Recipe, resolved: Any, model: Any, step: int, history: History
         "recipe": asdict(recipe), "losses": history.losses, "train_seconds": round(history.seconds, 3),
         "segments": history.segments, "val_losses": history.val_losses,
         "val_loss": history.val_losses[-1]["loss"] if history.val_losses else None,
+        "init_adapter": _init_record(recipe),
         "dataset": {"path": recipe.dataset,
                     "stats": json.loads(stats.read_text("utf-8")) if stats.is_file() else None},
         "architecture": {"n_head": cfg.num_attention_heads, "n_head_kv": cfg.num_key_value_heads,
@@ -473,6 +524,8 @@ def _train(recipe: Recipe, resume: bool, progress: TextIO | None) -> Path:
     config = LoraConfig(r=recipe.r, lora_alpha=recipe.alpha, lora_dropout=recipe.dropout,
                         target_modules=list(recipe.target_modules), bias="none", task_type="CAUSAL_LM")
     model = get_peft_model(model, config).to(device)
+    if not resume or latest_checkpoint(out) is None:
+        initialise(model, recipe)
     params = [p for p in model.parameters() if p.requires_grad]
     optimizer = torch.optim.AdamW(params, lr=recipe.lr, weight_decay=recipe.weight_decay)
 

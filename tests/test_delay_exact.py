@@ -86,6 +86,7 @@ def delayed_loops(draw: st.DrawFn) -> tuple[Plant, float, float, float | None]:
     tau = draw(st.floats(0.05, 1.0))
     a = draw(st.one_of(st.just(0.0), st.floats(0.02, 4.0), st.floats(-0.5, -0.02))) / tau
     den = [1.0, a] if draw(st.booleans()) else list(np.convolve([1.0, a], [1.0, draw(st.floats(0.5, 20.0)) / tau]))
+    den = [c if abs(c) > 1e-9 else 0.0 for c in den]  # poles at ±p: a true zero, not rounding's 1e-16
     plant = Plant.from_coeffs([draw(st.floats(0.1, 10.0))], den, tau)
     omega_l = draw(st.floats(0.1, 1.1)) / tau
     beta_l = draw(st.one_of(st.none(), st.floats(1.5, 40.0)))

@@ -180,6 +180,35 @@ def test_lora_round_trip_moves_the_answer_toward_the_target(isolated_home: Path,
     tuned = LlamaCppBackend(base, n_ctx=2048, adapter="trained-lora").chat(prompt, temperature=0.0, max_tokens=n).text
     assert _overlap(tuned, target) > 0.5, (tuned, target)
     assert _overlap(bare, target) < 0.1, (bare, target)
+    check_init_adapter_round_trip(recipe, final, adapter)
+
+
+def check_init_adapter_round_trip(recipe: object, final: Path, adapter: Path) -> None:
+    """A recipe's ``init_adapter`` loads an exported GGUF back into peft: exporting the loaded
+    weights again gives the same tensors (names, Q/K row order, values to f16)."""
+    import dataclasses
+    import shutil
+
+    import numpy as np
+    from peft import LoraConfig, get_peft_model
+
+    from controlagent.finetune.export import lora_tensors
+    from controlagent.finetune.train import initialise, load_base
+
+    again = dataclasses.replace(recipe, init_adapter=str(adapter))
+    model, _ = load_base(again.base)
+    model = get_peft_model(model, LoraConfig(r=again.r, lora_alpha=again.alpha, lora_dropout=0.0, bias="none",
+                                             target_modules=list(again.target_modules), task_type="CAUSAL_LM"))
+    initialise(model, again)
+    copy = final.parent / "reloaded"
+    model.save_pretrained(str(copy))
+    shutil.copy(final / "controlagent.json", copy / "controlagent.json")
+    first, second = lora_tensors(final)[0], lora_tensors(copy)[0]
+    assert sorted(first) == sorted(second)
+    for name, value in first.items():
+        assert np.array_equal(value.astype(np.float16), second[name].astype(np.float16)), name
+    with pytest.raises(FinetuneError, match="the recipe says r=8"):
+        initialise(model, dataclasses.replace(again, r=8))
 
 
 @pytest.mark.llm
