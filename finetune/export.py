@@ -177,7 +177,7 @@ def provenance(name: str, adapter: str | Path, checkpoint: str | Path) -> dict[s
             "final_val_loss": meta.get("val_loss"), "val_losses": meta.get("val_losses", []),
             "train_seconds": meta.get("train_seconds"), "segments": meta.get("segments"), "recipe": meta["recipe"],
             "teacher_seeds": stats.get("teacher_seeds", []), "protocols": stats.get("protocols", ["assisted"]),
-            "dataset": meta["dataset"]})
+            "init_adapter": meta.get("init_adapter"), "dataset": meta["dataset"]})
 
 
 def provenance_path(adapter: str | Path) -> Path:
