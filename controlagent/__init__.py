@@ -19,11 +19,11 @@ in the repository's ``docs/`` folder. Importing the package changes nothing in t
 process (BLAS threads, warnings, environment, matplotlib backend).
 """
 
-from controlagent.agents.loop import PROTOCOLS
 from controlagent.api import Design, Evaluation, design, evaluate, requirements
 from controlagent.errors import ControlAgentError, ControllerError, PlantError, RequirementsError
 from controlagent.loopshape import Controller, as_controller, loop_shaping
 from controlagent.plant import Plant, as_plant, parse_plant
+from controlagent.protocols import NAMES as PROTOCOLS
 from controlagent.requirements import Requirements
 from controlagent.session import Agent, close
 

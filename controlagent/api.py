@@ -15,13 +15,14 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from controlagent.agents.loop import DesignResult, check_protocol
+from controlagent.agents.loop import DesignResult
 from controlagent.agents.router import Route
 from controlagent.analysis import Performance
 from controlagent.arguments import design_arguments, requirement_arguments
 from controlagent.errors import ControlAgentError, RequirementsError
 from controlagent.loopshape import Controller, as_controller
 from controlagent.plant import Plant, as_plant
+from controlagent.protocols import DEFAULT, check_protocol
 from controlagent.requirements import Assessment, Requirements, Verdict, assess, parse_ts_window
 
 
@@ -262,7 +263,7 @@ class Design:
     backend: str = ""
     model: str = ""
     adapter: str | None = None
-    protocol: str = "assisted"
+    protocol: str = DEFAULT.name
     plant: Plant | None = None
     requirements: Requirements | None = None
     route: Route | None = None

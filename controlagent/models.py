@@ -27,6 +27,7 @@ from typing import Any
 
 import tomllib
 
+from controlagent import protocols
 from controlagent.config import cache_dir, config_dir, read_settings_text
 from controlagent.errors import ControlAgentError
 from controlagent.gguf_header import GGUFError, describe
@@ -89,6 +90,10 @@ class Registry:
         except KeyError:
             raise ModelError(f"unknown model {name!r}; known: {', '.join(sorted(self.entries))}") from None
 
+    def shipped_adapter(self, protocol: str) -> str | None:
+        """The adapter the registry ships for ``protocol`` (its :attr:`Protocol.adapter_key` field), if any."""
+        return getattr(self, protocols.get(protocol).adapter_key)
+
 
 @dataclass(frozen=True)
 class ResolvedModel:
@@ -136,12 +141,12 @@ def load_registry(user_file: str | Path | None = None) -> Registry:
 
 
 def chosen_adapter(adapter: str | Path | None, model: str, registry: Registry,
-                   protocol: str = "assisted") -> str | Path | None:
+                   protocol: str = protocols.DEFAULT.name) -> str | Path | None:
     """The adapter a llama.cpp model runs with: the one named, else the registry's default
     adapter for the protocol (``default_adapter``, or ``paper_adapter`` for the paper
     protocol) when its base is ``model``; ``"none"`` (any case) means the bare model."""
     if adapter is None:
-        name = registry.paper_adapter if protocol == "paper" else registry.default_adapter
+        name = registry.shipped_adapter(protocol)
         return name if name is not None and registry.entries[name].base == model else None
     return None if str(adapter).lower() == "none" else adapter
 

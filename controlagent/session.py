@@ -23,13 +23,14 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
-from controlagent.agents.loop import LoopOptions, check_protocol
+from controlagent.agents.loop import LoopOptions
 from controlagent.agents.proposers import ProposerKind, check_kind_protocol, make_proposer, proposer_kind
 from controlagent.agents.router import Route
 from controlagent.api import Design, requirements
 from controlagent.config import ConfigError, load_config
 from controlagent.errors import ControlAgentError
 from controlagent.plant import as_plant
+from controlagent.protocols import DEFAULT, check_protocol
 
 #: The routing choices: ``"computed"`` (from the plant) or ``"llm"`` (ask the model, cross-check).
 ROUTES: tuple[str, ...] = ("computed", "llm")
@@ -69,7 +70,7 @@ def default_protocol(kind: ProposerKind) -> str:
     >>> default_protocol(PROPOSERS["llamacpp"]), default_protocol(PROPOSERS["hand-rule"])
     ('assisted', 'paper')
     """
-    return "assisted" if "assisted" in kind.protocols else kind.protocols[0]
+    return DEFAULT.name if DEFAULT.name in kind.protocols else kind.protocols[0]
 
 
 def _file_identity(*paths: str | Path | None) -> tuple[Any, ...]:

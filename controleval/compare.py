@@ -14,10 +14,10 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Callable, Sequence
 
+from controlagent.protocols import NO_LLM, paper_rows_apply
 from controleval import metrics
 from controleval.metrics import HEADINGS, OVERALL, Stats
-from controleval.report import (COLUMNS, NO_LLM, PAPER, RunData, _cell, load_run, reference_note,
-                                reference_rows)
+from controleval.report import COLUMNS, RunData, _cell, load_run, reference_note, reference_rows
 from controleval.runner import RunError
 from controleval.tasks import ALL_TYPES, TASK_TYPES
 
@@ -116,10 +116,10 @@ def _references(runs: Sequence[RunData], extra: Sequence[str]) -> tuple[list[str
     for r in runs:
         method = r.manifest.get("method") or ""
         name = metrics.PAPER_NAME.get(method)
-        if name is None and r.protocol == PAPER and method in METHODS and METHODS[method].llm \
+        if name is None and paper_rows_apply(r.protocol) and method in METHODS and METHODS[method].llm \
                 and METHODS[method].kind == "loop":
             name = "ControlAgent"  # the agent loop under the paper protocol is the paper's experiment
-        if name is not None and r.protocol in (PAPER, NO_LLM) and name not in wanted:
+        if name is not None and (paper_rows_apply(r.protocol) or r.protocol == NO_LLM) and name not in wanted:
             wanted.append(name)
     return reference_rows(runs, wanted), wanted
 
@@ -203,7 +203,7 @@ def _paper_reference(run: RunData) -> list[float | None] | None:
     None for any run outside the paper protocol (assisted, or without an LLM), and for a run
     with task types the paper does not have (the engineering suite).
     """
-    if run.protocol != PAPER or not _controleval_only([run]):
+    if not paper_rows_apply(run.protocol) or not _controleval_only([run]):
         return None
     name = metrics.PAPER_NAME.get(run.manifest.get("method") or "")
     if name is None or name == "PIDtune" or name not in metrics.PAPER_ASR:

@@ -27,8 +27,8 @@ from pathlib import Path
 from typing import Any
 
 from controlagent.agents import templates
-from controlagent.agents.loop import (PROTOCOLS, Answer, DesignContext, DesignResult, LoopOptions, check_protocol,
-                                      realise, run_design, trace_iteration)
+from controlagent.agents.loop import (Answer, DesignContext, DesignResult, LoopOptions, realise, run_design,
+                                      trace_iteration)
 from controlagent.agents.proposers import PROPOSERS, make_proposer, proposer_kind
 from controlagent.agents.specs import AGENTS
 from controlagent.analysis import evaluate
@@ -36,6 +36,7 @@ from controlagent.errors import ControlAgentError
 from controlagent.limits import MAX_ITERATIONS
 from controlagent.llm.base import check_sampling
 from controlagent.memory import Attempt
+from controlagent.protocols import ASSISTED, BY_NAME, DEFAULT, NO_LLM, PAPER, check_protocol
 from controlagent.requirements import assess
 from controlagent.trace import TraceWriter
 from controleval import pidtune
@@ -61,32 +62,37 @@ class Method:
     cot: bool = False
     llm: bool = True
     proposer: str | None = None  # a fixed proposer kind (controlagent.agents.proposers.PROPOSERS), else --backend
-    protocols: tuple[str, ...] = PROTOCOLS[::-1]  # those it runs in; the first is its default
+    protocols: tuple[str, ...] = (ASSISTED.name, PAPER.name)  # those it runs in, its default first; () sends no prompt
+
+    @property
+    def default_protocol(self) -> str:
+        """The protocol it runs in when none is named; :data:`~controlagent.protocols.NO_LLM` without a prompt."""
+        return self.protocols[0] if self.protocols else NO_LLM
 
 
-PAPER = ("paper",)
+PAPER_ONLY = (PAPER.name,)
 
 
 METHODS: dict[str, Method] = {m.name: m for m in (
     Method("controlagent", "loop", "iterative agent loop with a language model"),
     Method("expert", "loop", "the rule-based expert engineer through the same loop", llm=False, proposer="expert"),
     Method("stepwise", "loop", "the paper-protocol teacher: steps a small model can compute", llm=False,
-           proposer="stepwise", protocols=PAPER),
+           proposer="stepwise", protocols=PAPER_ONLY),
     Method("hand-rule", "loop", "the crude floor: 4/Ts, fixed shape, one significant digit", llm=False,
-           proposer="hand-rule", protocols=PAPER),
+           proposer="hand-rule", protocols=PAPER_ONLY),
     Method("no-iteration", "loop", "agent loop stopped after its first design", LoopOptions(iterate=False)),
     Method("no-instruction", "loop", "agent loop without the design instruction", LoopOptions(instruction=False)),
     Method("no-python", "loop", "agent loop where the LLM computes K(s) itself", LoopOptions(python_agent=False)),
     Method("no-feedback", "loop", "agent loop with memory but no failure messages", LoopOptions(feedback=False)),
-    Method("zero-shot", "oneshot", "one call asking for the coefficients of K(s)", protocols=PAPER),
+    Method("zero-shot", "oneshot", "one call asking for the coefficients of K(s)", protocols=PAPER_ONLY),
     Method("zero-shot-cot", "oneshot", "one call, reasoning first, then the coefficients", cot=True,
-           protocols=PAPER),
+           protocols=PAPER_ONLY),
     Method("few-shot", "oneshot", "one call with two solved tasks of the same type", few_shot=True,
-           protocols=PAPER),
+           protocols=PAPER_ONLY),
     Method("few-shot-cot", "oneshot", "one call with two solved tasks and their reasoning", few_shot=True,
-           cot=True, protocols=PAPER),
+           cot=True, protocols=PAPER_ONLY),
     Method("pidtune", "pidtune", "frequency-domain PID tuner given the phase margin and a crossover", llm=False,
-           protocols=("none",)),  # no prompt: neither protocol applies
+           protocols=()),  # no prompt: neither protocol applies
 )}
 
 
@@ -123,14 +129,14 @@ class RunConfig:
     @property
     def run_protocol(self) -> str:
         """The protocol this run uses: the one asked for, else the method's default."""
-        return self.protocol or get_method(self.method).protocols[0]
+        return self.protocol or get_method(self.method).default_protocol
 
     def check(self) -> Method:
         """The method, after refusing options that do not fit it (LLM options, protocol)."""
         method = get_method(self.method)
         if self.protocol is not None:
             check_protocol(self.protocol)
-            if method.protocols == ("none",):
+            if not method.protocols:
                 raise MethodError(f"method {method.name!r} sends no prompt; drop --protocol")
             if self.protocol not in method.protocols:
                 raise MethodError(f"method {method.name!r} runs only in the {' or '.join(method.protocols)} "
@@ -172,7 +178,7 @@ class Row:
     reason: str
     tokens: dict[str, int] = field(default_factory=lambda: {"prompt": 0, "completion": 0})
     seconds: float = 0.0
-    protocol: str = "assisted"  # rows written before protocols existed were assisted runs
+    protocol: str = DEFAULT.name  # rows written before protocols existed were assisted runs
     resamples: int = 0  # model calls whose answer repeated a measured design (rows before: 0)
 
     @property
@@ -354,7 +360,7 @@ class Solver:
         """The method's loop switches with this run's budget and sampling settings."""
         c = self.config
         return dataclasses.replace(self.method.switches, max_iter=c.max_iter, compact=c.compact,
-                                   protocol=c.run_protocol if c.run_protocol in PROTOCOLS else "paper",
+                                   protocol=c.run_protocol if c.run_protocol in BY_NAME else PAPER.name,
                                    temperature=c.temperature, max_tokens=c.max_tokens,
                                    seed=trial_seed(c.seed, trial))
 

@@ -21,6 +21,7 @@ from pathlib import Path
 from typing import Any, Callable, Sequence
 
 from controlagent.outputs import check_out_file, prepare_dir, write_text
+from controlagent.protocols import NO_LLM, PAPER, paper_rows_apply
 from controleval import metrics
 from controleval.methods import Row
 from controleval.metrics import HEADINGS, OVERALL, Stats
@@ -37,7 +38,6 @@ def columns(runs: Sequence[RunData]) -> list[str]:
     if present <= set(TASK_TYPES):
         return COLUMNS
     return [t for t in ALL_TYPES if t in present] + [OVERALL]
-PAPER, ASSISTED, NO_LLM = "paper", "assisted", "none"
 
 
 def method_protocol(method: str | None) -> str:
@@ -51,15 +51,13 @@ def method_protocol(method: str | None) -> str:
     from controleval.methods import METHODS
 
     if method == "no-table":  # the removed method that ran the loop without the table
-        return PAPER
+        return PAPER.name
     m = METHODS.get(method or "")
     if m is None:
         return "unknown"
-    if m.kind == "pidtune":
-        return NO_LLM
     if m.kind == "loop" and not m.switches.python_agent:
-        return PAPER
-    return m.protocols[0]
+        return PAPER.name
+    return m.default_protocol
 
 
 def run_protocol(manifest: dict[str, Any], rows: Sequence[Row] = ()) -> str:
@@ -108,7 +106,8 @@ def reference_rows(runs: Sequence[RunData], names: Sequence[str] | None = None) 
     beside assisted runs alone.
     """
     protocols = {r.protocol for r in runs}
-    allowed = set(metrics.PAPER_ASR) if PAPER in protocols else ({"PIDtune"} if NO_LLM in protocols else set())
+    allowed = (set(metrics.PAPER_ASR) if any(map(paper_rows_apply, protocols))
+               else {"PIDtune"} if NO_LLM in protocols else set())
     return [n for n in (metrics.PAPER_ASR if names is None else names) if n in allowed]
 
 

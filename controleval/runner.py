@@ -48,6 +48,7 @@ from controlagent.errors import ControlAgentError
 from controlagent.limits import MAX_JOBS, MAX_TRIALS, MAX_WORKERS
 from controlagent.llm.runtime import physical_cores
 from controlagent.outputs import OutputError, open_fd, prepare_dir, write_text
+from controlagent.protocols import DEFAULT
 from controleval.methods import Row, RunConfig, Solver
 from controleval.tasks import ALL_TYPES, ENGINEERING_TYPES, TASK_TYPES, Task, dumps_tasks, load_tasks
 
@@ -320,7 +321,7 @@ def read_manifest(run_dir: str | os.PathLike[str]) -> dict[str, Any]:
 
 
 def _check_identity(old: Mapping[str, Any], new: Mapping[str, Any], run_dir: Path) -> None:
-    old = {"protocol": "assisted", **old}  # manifests from before protocols were assisted runs
+    old = {"protocol": DEFAULT.name, **old}  # manifests from before protocols were assisted runs
     diffs = [f"{k}: {json.dumps(old.get(k))} there, {json.dumps(new.get(k))} now" for k in IDENTITY
              if old.get(k) != new.get(k)]
     if diffs:

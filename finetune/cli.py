@@ -13,6 +13,7 @@ import typer
 
 from controlagent.cli_errors import cli_command
 from controlagent.errors import ControlAgentError
+from controlagent.protocols import DEFAULT, PAPER, get as get_protocol
 
 finetune_app = typer.Typer(help="Fine-tune small local models with LoRA on the expert's design traces.",
                            no_args_is_help=True)
@@ -43,7 +44,7 @@ def teacher_command(
     perturb: float = typer.Option(0.4, "--perturb", help="Share of tasks run a second time from a deliberately "
                                   "wrong first bandwidth (not trained on), so traces show recoveries from feedback."),
     quiet: bool = typer.Option(False, "--quiet", help="No progress bars."),
-    protocol: str = typer.Option("assisted", "--protocol", help="paper or assisted: the prompts the traces hold."),
+    protocol: str = typer.Option(DEFAULT.name, "--protocol", help="paper or assisted: the prompts the traces hold."),
     teacher: Optional[str] = typer.Option(None, "--teacher", help="Rule method that answers: expert or stepwise "
                                           "(default: expert when assisted, stepwise when paper)."),
     engineering: int = typer.Option(0, "--engineering", min=0, max=500, help="Also this many random plants of each "
@@ -71,7 +72,7 @@ def teacher_command(
 def collect_command(
     seeds: str = typer.Option(..., "--seeds", help="Comma-separated training seeds (never 0, the evaluation set)."),
     out: Path = typer.Option(..., "--out", help="Folder for one run directory per seed."),
-    protocol: str = typer.Option("paper", "--protocol", help="paper or assisted: the prompts the agent reads."),
+    protocol: str = typer.Option(PAPER.name, "--protocol", help="paper or assisted: the prompts the agent reads."),
     backend: Optional[str] = typer.Option(None, "--backend", help="llamacpp (default) or openai."),
     model: Optional[str] = typer.Option(None, "--model", help="Registry name or GGUF path; the served model's name "
                                         "for openai."),
@@ -203,7 +204,7 @@ def eval_command(
     limit: Optional[int] = typer.Option(None, "--limit", help="Only the first N tasks of each type."),
     max_iter: Optional[int] = typer.Option(None, "--max-iter", help="Iteration budget (default: the agents')."),
     workers: int = typer.Option(1, "--workers", help="Parallel worker processes."),
-    protocol: str = typer.Option("assisted", "--protocol", help="paper or assisted: the protocol base, adapter and "
+    protocol: str = typer.Option(DEFAULT.name, "--protocol", help="paper or assisted: the protocol base, adapter and "
                                  "the loop references run in."),
     reference: Optional[str] = typer.Option(None, "--reference", help="Methods without an LLM to run alongside "
                                             "(comma-separated; empty for none; default expert,pidtune when "
@@ -229,7 +230,7 @@ def eval_command(
 
     selected = parse_types(types)
     if reference is None:
-        reference = "expert,stepwise,hand-rule,pidtune" if protocol == "paper" else "expert,pidtune"
+        reference = ",".join(get_protocol(protocol).reference_methods)
     if adapter is None:
         from controlagent.models import load_registry
 
@@ -238,7 +239,7 @@ def eval_command(
         except ControlAgentError as exc:
             _fail(exc)
             return
-        adapter = registry.paper_adapter if protocol == "paper" else registry.default_adapter
+        adapter = registry.shipped_adapter(protocol)
         if adapter is None:
             _fail(ControlAgentError(f"the registry has no shipped {protocol}-protocol adapter; name one with --adapter"))
             return

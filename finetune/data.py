@@ -19,6 +19,7 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any, Iterable, Iterator, Sequence, TextIO
 
 from controlagent.errors import ControlAgentError
+from controlagent.protocols import DEFAULT, get as get_protocol
 from controlagent.trace import read_trace
 
 if TYPE_CHECKING:
@@ -106,7 +107,7 @@ def run_agent(seeds: Sequence[int], out: str | Path, config: Any, *, types: Sequ
 
 def run_teacher(seeds: Sequence[int], out: str | Path, *, compact: bool = True, types: Sequence[str] | None = None,
                 limit: int | None = None, n: int | None = None, workers: int = 1, perturb: float = 0.4,
-                progress: TextIO | None | bool = True, protocol: str = "assisted",
+                progress: TextIO | None | bool = True, protocol: str = DEFAULT.name,
                 teacher: str | None = None, engineering: int = 0) -> list[Path]:
     """Run a rule teacher on ``generate(seed)`` tasks, one run directory per seed under `out`.
 
@@ -149,7 +150,7 @@ def run_teacher(seeds: Sequence[int], out: str | Path, *, compact: bool = True, 
                 passes.append(("-perturbed", TaskSet(subset, clean.source), None, None, 1.0))
         for suffix, task_set, pass_types, pass_limit, share in passes:
             run_dir = Path(out) / f"seed-{seed}{suffix}"
-            config = RunConfig(method=teacher or ("stepwise" if protocol == "paper" else "expert"), compact=compact,
+            config = RunConfig(method=teacher or get_protocol(protocol).teacher, compact=compact,
                                seed=seed, perturb=share, protocol=protocol)
             run(task_set, config, run_dir, types=pass_types, limit=pass_limit, workers=workers,
                 command=[*command, "--protocol", protocol], progress=stream)
@@ -367,7 +368,7 @@ def teacher_seeds(run_dirs: Sequence[str | Path]) -> list[int]:
 
 def teacher_protocols(run_dirs: Sequence[str | Path]) -> list[str]:
     """The protocols the traces behind these runs were made in (older runs: assisted)."""
-    return sorted({m.get("protocol", "assisted") for m in _manifests(run_dirs)})
+    return sorted({m.get("protocol", DEFAULT.name) for m in _manifests(run_dirs)})
 
 
 def build_dataset(run_dirs: Sequence[str | Path], out: str | Path, *, include_failed: bool = False,

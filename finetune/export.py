@@ -16,6 +16,7 @@ from pathlib import Path
 from typing import Any
 
 from controlagent.finetune.data import FinetuneError
+from controlagent.protocols import DEFAULT
 from controlagent.finetune.train import META
 
 MODULES = {
@@ -176,7 +177,7 @@ def provenance(name: str, adapter: str | Path, checkpoint: str | Path) -> dict[s
             "base_sha256": meta["base_sha256"], "step": meta["step"], "final_losses": meta.get("losses", [])[-10:],
             "final_val_loss": meta.get("val_loss"), "val_losses": meta.get("val_losses", []),
             "train_seconds": meta.get("train_seconds"), "segments": meta.get("segments"), "recipe": meta["recipe"],
-            "teacher_seeds": stats.get("teacher_seeds", []), "protocols": stats.get("protocols", ["assisted"]),
+            "teacher_seeds": stats.get("teacher_seeds", []), "protocols": stats.get("protocols", [DEFAULT.name]),
             "init_adapter": meta.get("init_adapter"), "dataset": meta["dataset"]})
 
 

@@ -19,30 +19,20 @@ from controlagent._blas import single_thread_blas
 from controlagent.agents import templates
 from controlagent.agents.specs import AGENTS, AgentSpec
 from controlagent.agents.table import Candidate, design_table, render_table
+from controlagent import protocols
 from controlagent.analysis import evaluate
 from controlagent.errors import ControlAgentError
 from controlagent.loopshape import Controller, loop_shaping
 from controlagent.memory import Attempt, DesignMemory, best_attempt, number, round_to
 from controlagent.plant import Plant
+from controlagent.protocols import check_protocol
 from controlagent.requirements import Requirements, assess
 from controlagent.trace import TraceWriter
 
 
-#: The two experiments the loop runs (docs/protocols.md): ``paper``, the model writes every
-#: number and Python only measures; ``assisted``, Python's design table is in every prompt.
-PROTOCOLS: tuple[str, ...] = ("paper", "assisted")
-
-
-def check_protocol(name: str) -> str:
-    """``name`` when it is a protocol, else a :class:`ControlAgentError` naming both."""
-    if name not in PROTOCOLS:
-        raise ControlAgentError(f"unknown protocol {name!r}: protocol must be one of {', '.join(map(repr, PROTOCOLS))}")
-    return name
-
-
 @dataclass(frozen=True)
 class LoopOptions:
-    """Budget, sampling, the paper's ablation switches and the protocol (see :data:`PROTOCOLS`)."""
+    """Budget, sampling, the paper's ablation switches and the protocol (:mod:`controlagent.protocols`)."""
 
     max_iter: int | None = None
     iterate: bool = True
@@ -50,7 +40,7 @@ class LoopOptions:
     python_agent: bool = True
     feedback: bool = True
     compact: bool = False
-    protocol: str = "assisted"
+    protocol: str = protocols.DEFAULT.name
     temperature: float | None = None
     seed: int | None = None
     max_tokens: int | None = None
@@ -61,7 +51,7 @@ class LoopOptions:
     @property
     def table(self) -> bool:
         """Whether the prompt carries Python's design table (the assisted protocol)."""
-        return self.protocol == "assisted" and self.python_agent
+        return protocols.get(self.protocol).shows_table and self.python_agent
 
 
 @dataclass(frozen=True)
@@ -158,7 +148,8 @@ def build_messages(spec: AgentSpec, plant: Plant, req: Requirements, memory: Des
     The compact paper-protocol chat (the paper specialist's, docs/protocols.md) adds the
     plant's poles and gives every memory line its verdicts, from ``prompts/paper/``.
     """
-    paper = options.protocol == "paper" and options.compact and options.python_agent
+    own = protocols.get(options.protocol).prompt_folder if options.compact and options.python_agent else None
+    paper = own is not None  # the protocol's own compact chat: the poles line, memory lines with verdicts
     if options.instruction:
         system = templates.load(("compact/" if options.compact else "") + spec.instruction)
     else:
@@ -174,8 +165,9 @@ def build_messages(spec: AgentSpec, plant: Plant, req: Requirements, memory: Des
         else:
             sentences = last.assessment.brief() if options.compact else last.assessment.feedback()
         fb = templates.load(c + "feedback_header.txt") + (" " if options.compact else "\n") + sentences + "\n"
+    folder = own or c
     if options.python_agent:
-        fmt = templates.render(("paper/" if paper else c) + "response_format.txt",
+        fmt = templates.render(folder + "response_format.txt",
                                names=", ".join(f"<{n}>" for n in spec.knob_names))
     else:
         fmt = templates.load("response_format_coefficients.txt")
@@ -183,7 +175,7 @@ def build_messages(spec: AgentSpec, plant: Plant, req: Requirements, memory: Des
         table = current_table(spec, plant, req, memory, options)
     rows = render_table(table[0], spec.knob_names, options.compact) + "\n" if table is not None else ""
     facts = {"poles": poles_line(plant)} if paper else {}
-    user = templates.render(("paper/" if paper else c) + "design_user.txt", plant=str(plant), **facts,
+    user = templates.render(folder + "design_user.txt", plant=str(plant), **facts,
                             requirements=req.brief() if options.compact else req.describe(), memory=mem,
                             feedback=fb, table=rows, format=fmt)
     return [{"role": "system", "content": system}, {"role": "user", "content": user}]

@@ -20,8 +20,9 @@ from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
 
-from controlagent.agents.loop import PROTOCOLS, Answer, DesignContext, LoopOptions
+from controlagent.agents.loop import Answer, DesignContext, LoopOptions
 from controlagent.config import ConfigError, load_config
+from controlagent.protocols import NAMES, PAPER
 
 
 class ChatProposer:
@@ -48,7 +49,7 @@ class ChatProposer:
 
 
 #: The protocols each rule runs in: the expert in both, the others are paper-protocol rules.
-RULE_PROTOCOLS: dict[str, tuple[str, ...]] = {"expert": PROTOCOLS, "stepwise": ("paper",), "hand-rule": ("paper",)}
+RULE_PROTOCOLS: dict[str, tuple[str, ...]] = {"expert": NAMES, "stepwise": (PAPER.name,), "hand-rule": (PAPER.name,)}
 
 #: Rule proposers by name: the module and function that answer (imported late: the expert is heavy).
 RULES: dict[str, tuple[str, str]] = {
@@ -152,7 +153,7 @@ class ProposerKind:
     local: bool
     model: str | None
     build: Callable[..., Any]
-    protocols: tuple[str, ...] = PROTOCOLS
+    protocols: tuple[str, ...] = NAMES
 
     @property
     def llm(self) -> bool:

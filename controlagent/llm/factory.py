@@ -24,6 +24,7 @@ from typing import Any
 
 from controlagent.config import ConfigError, LLMConfig, load_config
 from controlagent.llm.base import ChatBackend, TraceSink
+from controlagent.protocols import DEFAULT, get as get_protocol
 
 BackendConstructor = Callable[[LLMConfig, TraceSink | None], ChatBackend]
 ENTRY_POINT_GROUP = "controlagent.backends"
@@ -125,8 +126,8 @@ def protocol_adapter(backend: str | None, model: str | None, adapter: str | None
     registry's paper specialist for that model, or ``"none"`` (the assisted agent was
     trained on prompts with the design table and is never used without it).
     """
-    if adapter is not None or protocol != "paper":
-        return adapter
+    if adapter is not None or get_protocol(protocol).adapter_key == DEFAULT.adapter_key:
+        return adapter  # the backend loads the default protocol's adapter itself
     from controlagent.models import chosen_adapter, load_registry
 
     cfg = load_config().with_overrides(backend=backend, model=model)
@@ -136,5 +137,5 @@ def protocol_adapter(backend: str | None, model: str | None, adapter: str | None
     name = cfg.model or registry.default
     if name not in registry.entries:
         return "none"  # a model given by path has no registered specialist
-    found = chosen_adapter(None, name, registry, "paper")
+    found = chosen_adapter(None, name, registry, protocol)
     return str(found) if found is not None else "none"
