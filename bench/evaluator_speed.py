@@ -25,7 +25,8 @@ from scipy.integrate import solve_ivp
 from scipy.signal import tf2ss
 
 from controlagent.analysis import evaluate, pade, settling_time_of, simulate_delayed_step
-from controlagent.loopshape import LEAD_AGENTS, loop_shaping
+from controlagent.agents.specs import LEAD_AGENTS
+from controlagent.loopshape import loop_shaping
 from controlagent.plant import Plant
 from controlagent.requirements import Requirements, assess
 

@@ -28,7 +28,7 @@ from typing import Sequence
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from controlagent.agents.loop import LoopOptions, run_design  # noqa: E402
-from controlagent.agents.proposers import ExpertProposer  # noqa: E402
+from controlagent.agents.proposers import RuleProposer  # noqa: E402
 from controlagent.memory import Attempt  # noqa: E402
 from controlagent.plant import Plant  # noqa: E402
 from controlagent.requirements import Requirements  # noqa: E402
@@ -50,7 +50,7 @@ def run_expert(task: Task | tuple[Plant, Requirements], budget: int | None = Non
         req = task.requirements_with_gain_margin() if gain_margin else task.requirements
     else:
         plant, req = task
-    result = run_design(plant, req, ExpertProposer(), options=LoopOptions(max_iter=budget, protocol="assisted" if table else "paper"))
+    result = run_design(plant, req, RuleProposer("expert"), options=LoopOptions(max_iter=budget, protocol="assisted" if table else "paper"))
     return result.success, result.iterations, result.attempts
 
 

@@ -26,9 +26,6 @@ from controlagent.errors import ControllerError
 from controlagent.limits import MAX_BETA, MAX_DEGREE, MAX_OMEGA, MIN_OMEGA
 from controlagent.plant import Plant, Rational, _check_coeffs, _trim, as_plant, system_coeffs
 
-#: Agents whose structure includes the lead term (``docs/controller.md``).
-LEAD_AGENTS = frozenset({3, 4, 6})
-
 
 @dataclass(frozen=True)
 class Controller(Rational):

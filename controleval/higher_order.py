@@ -14,6 +14,7 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
+from controlagent.agents.specs import BETA_B, BETA_L, OMEGA_L
 from controlagent.analysis import Performance, evaluate
 from controlagent.errors import ControlAgentError
 from controlagent.loopshape import loop_shaping
@@ -98,9 +99,9 @@ def _search(plant: Plant, req: Requirements, rng: np.random.Generator, tries: in
 def find_witness(plant: Plant, req: Requirements, seed: int = 0, tries: int = 4000) -> list[float] | None:
     """Knobs of a design that meets ``req``: the expert first, then a random search."""
     from controlagent.agents.loop import run_design
-    from controlagent.agents.proposers import ExpertProposer
+    from controlagent.agents.proposers import RuleProposer
 
-    result = run_design(plant, req, ExpertProposer())
+    result = run_design(plant, req, RuleProposer("expert"))
     if result.success and result.best is not None:
         return list(result.best.parameter)
     return _search(plant, req, np.random.default_rng(seed), tries)
@@ -287,7 +288,7 @@ def _random_witness(plant: Plant, pm: float, rng: np.random.Generator) -> tuple[
         return None
     for _ in range(_REFINE_TRIES):
         w, bb, bl = (k * 10 ** rng.normal(0.0, 0.15) for k in best[0])
-        knobs = [_sig(min(w, 1e4)), _sig(min(bb, 100.0)), _sig(min(max(bl, 1.0), 100.0))]
+        knobs = [_sig(min(w, OMEGA_L.high)), _sig(min(bb, BETA_B.high)), _sig(min(max(bl, BETA_L.low), BETA_L.high))]
         perf = _feasible(plant, knobs, pm)
         if perf is not None and miss((knobs, perf)) < miss(best):
             best = (knobs, perf)

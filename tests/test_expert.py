@@ -14,14 +14,14 @@ from controleval.generate import generate
 from controleval.tasks import load_task_file
 
 from controlagent.agents.loop import LoopOptions, run_design
-from controlagent.agents.proposers import ExpertProposer
+from controlagent.agents.proposers import RuleProposer
 
 
 def run_expert(task, budget=None, gain_margin=False):
     """The expert through the real agent loop: (success, iterations, attempts)."""
     plant, req = task if isinstance(task, tuple) else (
         task.plant, task.requirements_with_gain_margin() if gain_margin else task.requirements)
-    result = run_design(plant, req, ExpertProposer(), options=LoopOptions(max_iter=budget))
+    result = run_design(plant, req, RuleProposer("expert"), options=LoopOptions(max_iter=budget))
     return result.success, result.iterations, result.attempts
 
 DEMO = parse_plant("19.95/(s+0.3897)")
@@ -186,7 +186,7 @@ HIGHER_ORDER = load_task_file(Path(__file__).resolve().parents[1] / "controleval
 
 def run_paper(task, budget=None):
     """The paper protocol: the expert's own propose, no design table in the loop."""
-    result = run_design(task.plant, task.requirements, ExpertProposer(),
+    result = run_design(task.plant, task.requirements, RuleProposer("expert"),
                         options=LoopOptions(max_iter=budget, protocol="paper"))
     return result.success, result.iterations, result.attempts
 

@@ -8,7 +8,7 @@ import pytest
 
 from controlagent.agents.expert import propose
 from controlagent.agents.loop import DesignContext, LoopOptions, build_messages, run_design
-from controlagent.agents.proposers import ExpertProposer
+from controlagent.agents.proposers import RuleProposer
 from controlagent.agents.specs import AGENTS
 from controlagent.agents.table import design_table, label, render_table
 from controlagent.analysis import evaluate
@@ -113,21 +113,21 @@ def test_assessment_brief_names_each_failure() -> None:
 def test_expert_names_its_row_and_perturbed_starts_are_marked(tmp_path) -> None:
     spec = AGENTS[1]
     ctx = DesignContext(spec, DEMO, REQ, ())
-    a = ExpertProposer().propose([], spec.schema(), ctx, LoopOptions())
+    a = RuleProposer("expert").propose([], spec.schema(), ctx, LoopOptions())
     rows, pick = design_table(1, DEMO, REQ, [])
     assert a.parsed == {"design": f"Row {label(pick)}: {rows[pick].rule}.", "parameter": rows[pick].parameter}
     assert a.teach
-    full = ExpertProposer().propose([], spec.schema(), ctx, LoopOptions(protocol="paper"))
+    full = RuleProposer("expert").propose([], spec.schema(), ctx, LoopOptions(protocol="paper"))
     assert full.parsed["parameter"] == rows[pick].parameter and "Aiming at Ts" in full.parsed["design"]
-    bad = ExpertProposer(perturb=1.0, seed=3).propose([], spec.schema(), ctx, LoopOptions())
-    again = ExpertProposer(perturb=1.0, seed=3).propose([], spec.schema(), ctx, LoopOptions())
+    bad = RuleProposer("expert", perturb=1.0, seed=3).propose([], spec.schema(), ctx, LoopOptions())
+    again = RuleProposer("expert", perturb=1.0, seed=3).propose([], spec.schema(), ctx, LoopOptions())
     assert not bad.teach and bad.parsed == again.parsed and bad.parsed["parameter"] != rows[pick].parameter
     with pytest.raises(ValueError):
-        ExpertProposer(perturb=2.0)
+        RuleProposer("expert", perturb=2.0)
     trace = tmp_path / "t.jsonl"
     narrow = Requirements(71.54, 1.5, 2.0, 1e-4)  # a bandwidth off by 2x or more misses it
     with TraceWriter(trace) as tw:
-        result = run_design(DEMO, narrow, ExpertProposer(perturb=1.0, seed=3), spec, trace=tw)
+        result = run_design(DEMO, narrow, RuleProposer("expert", perturb=1.0, seed=3), spec, trace=tw)
     assert result.success and result.iterations >= 2
     teach = [r["teach"] for r in read_trace(trace) if r["kind"] == "iteration"]
     assert teach[0] is False and all(teach[1:])
@@ -141,7 +141,7 @@ def test_dataset_skips_answers_marked_not_to_teach(tmp_path) -> None:
     with TraceWriter(trace) as tw:
         # what the task was (as `controlagent design` records it), so the data builder can verify the success
         tw.write("route", task=None, plant=DEMO.to_dict(), requirements=req.to_dict())
-        run_design(DEMO, req, ExpertProposer(perturb=1.0, seed=3), AGENTS[1], LoopOptions(compact=True), trace=tw)
+        run_design(DEMO, req, RuleProposer("expert", perturb=1.0, seed=3), AGENTS[1], LoopOptions(compact=True), trace=tw)
     records = [r for r in read_trace(trace) if r["kind"] == "iteration"]
     examples = examples_from_trace(trace)
     assert len(examples) == len(records) - 1

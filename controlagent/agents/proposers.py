@@ -21,6 +21,7 @@ from dataclasses import dataclass
 from typing import Any
 
 from controlagent.agents.loop import Answer, DesignContext, LoopOptions
+from controlagent.agents.specs import OMEGA_L
 from controlagent.config import ConfigError, load_config
 from controlagent.protocols import NAMES, PAPER
 
@@ -114,15 +115,10 @@ class RuleProposer:
             rng = self._rng(context)
             if rng.random() < self.perturb:
                 factor = math.exp(rng.choice((-1, 1)) * rng.uniform(0.7, 2.5))
-                parameter = [min(parameter[0] * factor, 1e4), *parameter[1:]]
+                parameter = [min(parameter[0] * factor, OMEGA_L.high), *parameter[1:]]
                 design, teach = "A deliberately off-target bandwidth, to learn from the feedback.", False
         parsed = {"design": design, "parameter": [float(f"{v:.6g}") for v in parameter]}
         return Answer(json.dumps(parsed), parsed, None, 0, 0, time.perf_counter() - start, teach=teach)
-
-
-def ExpertProposer(perturb: float = 0.0, seed: int = 0) -> RuleProposer:  # noqa: N802 - the old name
-    """The expert engineer as a proposer (a :class:`RuleProposer` with ``rule="expert"``)."""
-    return RuleProposer("expert", perturb, seed)
 
 
 # --------------------------------------------------------------------------- the registry

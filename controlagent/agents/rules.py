@@ -29,14 +29,14 @@ import math
 from typing import Any, Sequence
 
 from controlagent.agents.expert import Proposal
-from controlagent.loopshape import LEAD_AGENTS
+from controlagent.agents.specs import LEAD_AGENTS, OMEGA_L
 from controlagent.memory import number, round_to
 from controlagent.plant import Plant
 from controlagent.requirements import Requirements
 
 __all__ = ["hand_rule", "number", "round_to", "stepwise", "verdict"]
 
-OMEGA_MAX = 1e4
+OMEGA_MAX = OMEGA_L.high
 FIRST = 12.0  # omega_L = FIRST / Ts_max: a settling time near a third of the upper limit
 LEAD_DOUBLE_UP_TO = 10.0  # the lead doubles while below this, then the PI shape does
 BETA_B_DOUBLE_UP_TO = 30.0

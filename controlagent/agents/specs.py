@@ -49,7 +49,8 @@ class AgentSpec:
 
     @property
     def lead(self) -> bool:
-        return any(k.name == "beta_l" for k in self.knobs)
+        """Whether its controller carries a lead (the knob ``beta_l``)."""
+        return any(k.name == BETA_L.name for k in self.knobs)
 
     @property
     def knob_names(self) -> tuple[str, ...]:
@@ -86,3 +87,17 @@ AGENTS: dict[int, AgentSpec] = {
     5: AgentSpec(5, PI, 20),
     6: AgentSpec(6, PI_LEAD, 30),
 }
+
+#: The agents whose controller carries a lead (``beta_l``): 3, 4 and 6.
+LEAD_AGENTS: frozenset[int] = frozenset(n for n, spec in AGENTS.items() if spec.lead)
+
+
+def check_agent(agent: Any) -> int:
+    """``agent`` when it is one of :data:`AGENTS`, else a :class:`ValueError`.
+
+    >>> check_agent(3), sorted(LEAD_AGENTS)
+    (3, [3, 4, 6])
+    """
+    if agent not in tuple(AGENTS):  # a tuple: an unhashable agent is refused alike
+        raise ValueError(f"agent must be 1-6, got {agent!r}")
+    return agent
