@@ -16,16 +16,11 @@ from typing import Any, Callable, Sequence
 
 from controlagent.protocols import NO_LLM, paper_rows_apply
 from controleval import metrics
-from controleval.metrics import HEADINGS, OVERALL, Stats
-from controleval.report import COLUMNS, RunData, _cell, load_run, reference_note, reference_rows
+from controleval.metrics import OVERALL, Stats
+from controleval.rundata import COLUMNS, SHORT, RunData, cell, load_run, reference_note, reference_rows
 from controleval.runner import RunError
 from controleval.tasks import ALL_TYPES, TASK_TYPES
 
-#: Short names of the task types for table rows and chart ticks (unambiguous, unlike the paper's).
-SHORT: dict[str, str] = dict(zip(TASK_TYPES, (
-    "1st stb fast", "1st stb mod", "1st stb slow", "2nd stb fast", "2nd stb mod", "2nd stb slow",
-    "1st ustb", "2nd ustb", "1st delay", "higher"))) | {
-    t: h for t, h in HEADINGS.items() if t not in TASK_TYPES} | {OVERALL: "overall"}
 
 
 @dataclass
@@ -135,7 +130,7 @@ def _type_table(names: Sequence[str], tables: Sequence[dict[str, Stats]], pick: 
         vals = [pick(tab[t]) if t in tab else None for tab in tables]
         if all(tab.get(t) is None for tab in tables):
             continue
-        cells = [_cell(v, digits) for v in vals] + [_cell(r.get(t), digits) for r in refs.values()]
+        cells = [cell(v, digits) for v in vals] + [cell(r.get(t), digits) for r in refs.values()]
         if diffs:
             cells += ["-" if v is None or vals[0] is None else f"{v - vals[0]:+.{digits}f}" for v in vals[1:]]
         lines.append("| " + " | ".join([SHORT.get(t, t) if t != OVERALL else OVERALL, *cells]) + " |")
@@ -162,9 +157,9 @@ def render(runs: Sequence[RunData], paper: Sequence[str] = (), chart: Path | Non
         m, s = r.manifest, tab[OVERALL]
         info.append(f"| {n} | {m.get('method')} | {r.protocol} | {m.get('backend')} | {m.get('model')} | "
                     f"{m.get('adapter') or '-'} | {(m.get('tasks') or {}).get('source')} | "
-                    f"{len({row.trial for row in r.rows})} | {len(r.rows)} | {_cell(s.asr)} | {_cell(s.agsr)} | "
-                    f"{_cell(s.first_design)} | {_cell(s.mean_iterations, 2)} | {_cell(s.tokens_per_task, 0)} | "
-                    f"{_cell(s.seconds_per_task, 2)} |")
+                    f"{len({row.trial for row in r.rows})} | {len(r.rows)} | {cell(s.asr)} | {cell(s.agsr)} | "
+                    f"{cell(s.first_design)} | {cell(s.mean_iterations, 2)} | {cell(s.tokens_per_task, 0)} | "
+                    f"{cell(s.seconds_per_task, 2)} |")
     parts = ["# ControlEval comparison", "\n".join(info)]
     if warnings:
         parts.append("\n".join(f"> warning: {w}" for w in warnings))

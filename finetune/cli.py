@@ -221,7 +221,7 @@ def eval_command(
     import sys
 
     from controleval.methods import RunConfig
-    from controleval.report import compare
+    from controleval.compare import compare
     from controleval.runner import load_task_set, run
 
     from controleval.methods import get_method

@@ -206,7 +206,7 @@ def record_scores(adapter: str, runs: dict[str, Path], command: list[str], label
     provenance, under ``controleval[label]`` (one entry per evaluation folder)."""
     from controlagent.models import resolve_model
     from controleval import metrics
-    from controleval.report import load_run
+    from controleval.rundata import load_run
 
     path = provenance_path(resolve_model(adapter).path)
     if not path.is_file():

@@ -12,7 +12,8 @@ from controleval.charts import asr_chart, budget_chart, errors_chart, merged, sp
 from controleval.cli import eval_app
 from controleval.compare import _paper_reference, chart_title, plot_asr
 from controleval.generate import generate
-from controleval.report import load_run, plot_budget, plot_errors
+from controleval.report import plot_budget, plot_errors
+from controleval.rundata import load_run
 from controleval.tasks import save_tasks
 
 runner = CliRunner()

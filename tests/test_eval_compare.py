@@ -17,7 +17,8 @@ from typer.testing import CliRunner
 from controleval.cli import eval_app
 from controleval.compare import SHORT, compare, differences
 from controleval.generate import generate
-from controleval.report import load_run, method_protocol, run_protocol, write_report
+from controleval.report import write_report
+from controleval.rundata import load_run, method_protocol, run_protocol
 from controleval.tasks import save_tasks
 
 runner = CliRunner()

@@ -690,9 +690,9 @@ def test_reports_never_print_nan_or_inf(expert_run: Path, tmp_path: Path) -> Non
     report = (tmp_path / "c.md").read_text()
     for word in ("nan", "inf"):
         assert f" {word} " not in report.lower() and f" {word} " not in text.lower()
-    from controleval.report import _cell
+    from controleval.rundata import cell
 
-    assert [_cell(v) for v in (math.nan, math.inf, -math.inf, None, 1.25)] == ["-", "-", "-", "-", "1.2"]
+    assert [cell(v) for v in (math.nan, math.inf, -math.inf, None, 1.25)] == ["-", "-", "-", "-", "1.2"]
 
 
 # ----------------------------------------------------------------------------- 8. plain bad input
