@@ -15,9 +15,9 @@ import re
 from pathlib import Path
 from typing import Any
 
+from controlagent.finetune.checkpoints import META
 from controlagent.finetune.data import FinetuneError
 from controlagent.protocols import DEFAULT
-from controlagent.finetune.train import META
 
 MODULES = {
     "self_attn.q_proj": "attn_q", "self_attn.k_proj": "attn_k", "self_attn.v_proj": "attn_v",

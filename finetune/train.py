@@ -26,12 +26,10 @@ from dataclasses import asdict, dataclass, field, fields
 from pathlib import Path
 from typing import Any, TextIO
 
+from controlagent.finetune.checkpoints import LAST, META, latest_checkpoint, save_checkpoint
 from controlagent.finetune.data import FinetuneError
 
-META = "controlagent.json"
 DEFAULT_TARGETS = ("q_proj", "k_proj", "v_proj", "o_proj")
-#: The state at the last step of an interrupted segment (Ctrl-C, SIGTERM); ``--resume`` takes the newest state.
-LAST = "checkpoint-last"
 #: Third-party warnings that say nothing about the run; silenced inside :func:`train` only.
 #: (peft warns at every save that a base loaded from a GGUF folder has no config file.)
 KNOWN_WARNINGS = (
@@ -380,44 +378,6 @@ def _meta(recipe: Recipe, resolved: Any, model: Any, step: int, history: History
     }
 
 
-def _save(model: Any, optimizer: Any, where: Path, meta: dict[str, Any]) -> None:
-    """Write a checkpoint atomically: into a hidden folder, then renamed over ``where``."""
-    import torch
-
-    tmp, old = where.with_name(f".{where.name}.tmp"), where.with_name(f".{where.name}.old")
-    shutil.rmtree(tmp, ignore_errors=True)
-    tmp.mkdir(parents=True)
-    model.save_pretrained(str(tmp))
-    torch.save({"optimizer": optimizer.state_dict(), "step": meta["step"]}, tmp / "optimizer.pt")
-    (tmp / META).write_text(json.dumps(meta, indent=2) + "\n", encoding="utf-8")
-    shutil.rmtree(old, ignore_errors=True)
-    if where.exists():
-        os.replace(where, old)
-    os.replace(tmp, where)
-    shutil.rmtree(old, ignore_errors=True)
-
-
-def _checkpoint_step(path: Path) -> int | None:
-    """The step a complete checkpoint folder holds (None when it is not one)."""
-    if not all((path / f).is_file() for f in (META, "optimizer.pt", "adapter_model.safetensors")):
-        return None
-    try:
-        return int(json.loads((path / META).read_text("utf-8"))["step"])
-    except (OSError, ValueError, KeyError, TypeError):
-        return None
-
-
-def latest_checkpoint(out: Path) -> Path | None:
-    """The newest saved state under ``out``: ``checkpoint-N``, ``checkpoint-last`` or ``final``.
-
-    A checkpoint folder was left behind at the step it was written; ``checkpoint-last``
-    holds an interrupted segment's last step and ``final`` the end of a finished one.
-    """
-    found = [(step, p) for p in [*out.glob("checkpoint-*"), out / "final"]
-             if p.is_dir() and (step := _checkpoint_step(p)) is not None]
-    return max(found, key=lambda sp: (sp[0], sp[1].name == "final"))[1] if found else None
-
-
 @contextlib.contextmanager
 def quiet_libraries() -> Iterator[None]:
     """Silence the known third-party warnings, transformers' info logging and its progress bars.
@@ -568,7 +528,7 @@ def _train(recipe: Recipe, resume: bool, progress: TextIO | None) -> Path:
                 if progress and loss is not None:
                     print(f"step {step}/{total} val_loss {loss:.4f} ({len(val)} validation examples)",
                           file=progress, flush=True)
-            _save(bare, optimizer, where, _meta(recipe, resolved, bare, step, history))
+            save_checkpoint(bare, optimizer, where, _meta(recipe, resolved, bare, step, history))
 
     model.train()
     with _stop_requests(enabled=acc is None) as stop:
