@@ -38,7 +38,9 @@ from controlagent._blas import single_thread_blas
 from controlagent.errors import ControlAgentError, EvaluationError
 from controlagent.limits import MAX_DELAY_TURNS, MAX_PADE_ORDER
 from controlagent.loopshape import Controller
-from controlagent.plant import Plant, _trim
+from controlagent.delayed import cross_time
+from controlagent.plant import Plant
+from controlagent.rational import pade, separate_poles, trim
 
 SETTLING_BAND = 0.02
 
@@ -112,24 +114,6 @@ class Performance:
 
 # --------------------------------------------------------------------------- polynomials
 
-def pade(delay: float, order: int) -> tuple[np.ndarray, np.ndarray]:
-    """Padé approximation of ``exp(-delay s)`` as (num, den), highest power first.
-
-    First order: ``(1 - 0.05 s)/(1 + 0.05 s)``, scaled to a monic denominator.
-
-    >>> n, d = pade(0.1, 1)
-    >>> n.tolist(), d.tolist()
-    ([-1.0, 20.0], [1.0, 20.0])
-    """
-    if order < 1:
-        raise ValueError("Padé order must be >= 1")
-    c = [math.factorial(2 * order - k) * math.factorial(order)
-         / (math.factorial(2 * order) * math.factorial(k) * math.factorial(order - k)) for k in range(order + 1)]
-    num = np.array([c[k] * (-delay) ** k for k in range(order, -1, -1)])
-    den = np.array([c[k] * delay ** k for k in range(order, -1, -1)])
-    return num / den[0], den / den[0]
-
-
 def _lpad(p: np.ndarray, size: int) -> np.ndarray:
     """Left-pad coefficients with zeros to ``size`` (same polynomial, more leading zeros)."""
     return p if p.size == size else np.concatenate([np.zeros(size - p.size), p])
@@ -139,7 +123,7 @@ def _clean(p: np.ndarray, rel: float = 1e-14) -> np.ndarray:
     """Zero coefficients negligible next to the largest one, then drop leading zeros."""
     p = np.asarray(p, dtype=float)
     big = np.max(np.abs(p)) if p.size else 0.0
-    return _trim(np.where(np.abs(p) < rel * big, 0.0, p))
+    return trim(np.where(np.abs(p) < rel * big, 0.0, p))
 
 
 def _jw_poly(p: np.ndarray, scale: float) -> np.ndarray:
@@ -155,7 +139,7 @@ def _real_positive_roots(poly: np.ndarray, rtol: float = 1e-3) -> np.ndarray:
     scale = np.max(np.abs(poly)) if poly.size else 0.0
     if scale == 0:
         return np.array([])
-    poly = _trim(np.where(np.abs(poly) < 1e-13 * scale, 0.0, poly))
+    poly = trim(np.where(np.abs(poly) < 1e-13 * scale, 0.0, poly))
     if poly.size < 2:
         return np.array([])
     r = np.roots(poly)
@@ -450,29 +434,10 @@ class StepResponse:
         return np.unique(np.concatenate(pieces))
 
 
-def _separate(poles: np.ndarray, rel: float = 1e-6) -> np.ndarray | None:
-    """Split (nearly) repeated poles by relative steps of ``rel``, keeping conjugate pairs.
-
-    A repeated pole makes the modal expansion singular; moving it by 1e-6 of its size
-    changes the response by about that fraction, far below the 2% band. Returns None
-    when no two poles are that close.
-    """
-    gaps = np.abs(poles[:, None] - poles[None, :])
-    np.fill_diagonal(gaps, np.inf)
-    if np.all(gaps >= rel * np.maximum(np.abs(poles)[:, None], 1e-12)):
-        return None
-    upper = [p for p in poles if p.imag >= 0]
-    out: list[complex] = []
-    for p in upper:
-        k = sum(1 for q in out if abs(q - p) < rel * max(abs(p), 1e-12))
-        out.append(complex(p) * (1 + rel * k) if k else complex(p))
-    return np.array(out + [q.conjugate() for q in out if q.imag > 0])
-
-
 def _step_response(num: np.ndarray, den: np.ndarray, poles: np.ndarray) -> StepResponse:
     """Modal expansion of the unit step response of ``num/den`` at the given poles."""
     y_ss = float(np.polyval(num, 0.0) / np.polyval(den, 0.0))
-    split = _separate(poles)
+    split = separate_poles(poles)
     if split is not None:
         den = np.real(np.poly(split)) * den[0]
         poles = split
@@ -515,16 +480,9 @@ def step_metrics(resp: StepResponse, band: float = SETTLING_BAND) -> dict[str, f
     lo_idx = np.flatnonzero(ys >= 0.1 * abs(y_ss))
     hi_idx = np.flatnonzero(ys >= 0.9 * abs(y_ss))
     if lo_idx.size and hi_idx.size:
-        rise = _cross_time(t, ys, lo_idx[0], 0.1 * abs(y_ss))
-        rise = _cross_time(t, ys, hi_idx[0], 0.9 * abs(y_ss)) - rise
+        rise = cross_time(t, ys, lo_idx[0], 0.1 * abs(y_ss))
+        rise = cross_time(t, ys, hi_idx[0], 0.9 * abs(y_ss)) - rise
     return {"settling_time": float(ts), "overshoot": float(overshoot), "rise_time": None if rise is None else float(rise)}
-
-
-def _cross_time(t: np.ndarray, y: np.ndarray, i: int, level: float) -> float:
-    if i == 0:
-        return float(t[0])
-    t0, t1, y0, y1 = t[i - 1], t[i], y[i - 1], y[i]
-    return float(t0 + (level - y0) * (t1 - t0) / (y1 - y0)) if y1 != y0 else float(t1)
 
 
 def delay_rhp_roots(num: np.ndarray, den: np.ndarray, delay: float) -> int | None:
@@ -536,7 +494,7 @@ def delay_rhp_roots(num: np.ndarray, den: np.ndarray, delay: float) -> int | Non
     step turns the phase by less than 30 degrees. Returns None for a neutral loop
     (``|L(inf)| >= 1/2``), where no such R exists, or a root on the axis itself.
     """
-    roots = [abs(r) for p in (num, den) if len(_trim(p)) > 1 for r in np.roots(_trim(p))]
+    roots = [abs(r) for p in (num, den) if len(trim(p)) > 1 for r in np.roots(trim(p))]
     radius = 4.0 * max([1.0, 4.0 / delay, *roots])
     for _ in range(12):
         theta = np.linspace(-np.pi / 2, np.pi / 2, 181)
@@ -647,8 +605,8 @@ def _evaluate(plant: Plant, controller: Controller, pade_order: int, stability_m
     m = margins(loop, [controller.params.get("omega_L", 0.0)])
     num, char, model = closed_loop(plant, controller, pade_order)
     notes: list[str] = []
-    char_t = _trim(char)
-    if char_t.size < 2 or char_t.size < _trim(num).size:
+    char_t = trim(char)
+    if char_t.size < 2 or char_t.size < trim(num).size:
         notes.append("ill-posed loop: 1 + L(s) vanishes at infinite frequency")
         return Performance(False, **_margin_fields(m), settling_time=None, overshoot=None, rise_time=None,
                            steadystate_error=None, closed_loop_poles=(), time_model=model, notes=tuple(notes))
@@ -738,14 +696,14 @@ def _pade_horizon(pade_model: tuple[np.ndarray, np.ndarray, np.ndarray], band_am
 
 
 def _pad_to(p: np.ndarray, size: int) -> np.ndarray:
-    return _lpad(_trim(p), size)
+    return _lpad(trim(p), size)
 
 
 def step_response(plant: Plant, controller: Controller, pade_order: int = 5) -> StepResponse | None:
     """Closed-loop unit step response in modal form, or None when the loop is unstable."""
     num, char, _ = closed_loop(plant, controller, pade_order)
-    char = _trim(char)
-    if char.size < 2 or char.size < _trim(num).size:
+    char = trim(char)
+    if char.size < 2 or char.size < trim(num).size:
         return None
     poles = np.roots(char)
     if np.any(poles.real >= 0):

@@ -21,6 +21,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from controlagent.rational import separate_poles, trim
+
+
 #: Largest ``h * w`` for the fastest frequency the loop's signals carry.
 STEP_RADIANS = 0.05
 #: Fewest and most integration steps per delay.
@@ -29,11 +32,6 @@ MIN_STEPS_PER_DELAY, MAX_STEPS_PER_DELAY = 8, 1_000
 MAX_BLOCKS = 20_000
 #: Most samples one simulation may keep.
 MAX_SAMPLES = 2_000_000
-
-
-def _trim(p: np.ndarray) -> np.ndarray:
-    nz = np.flatnonzero(p)
-    return p[nz[0]:] if nz.size else p[-1:]
 
 
 def _mode_weights(z: np.ndarray, h: float) -> tuple[np.ndarray, np.ndarray]:
@@ -90,7 +88,6 @@ class HoldBlock:
         return cls(out, (powers * residues[:, None]).T, powers[:, m], to_state)
 
 
-
 def loop_map(g: HoldBlock, k: HoldBlock) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """One delay interval of the closed loop as ``S' = M S + c``, with output ``y = Q S``.
 
@@ -110,15 +107,14 @@ def loop_map(g: HoldBlock, k: HoldBlock) -> tuple[np.ndarray, np.ndarray, np.nda
 
 def _modes(num: np.ndarray, den: np.ndarray) -> tuple[float, np.ndarray, np.ndarray]:
     """``num/den = d + sum r_i/(s - p_i)`` (poles and residues complex)."""
-    from controlagent.analysis import _separate
 
-    num, den = _trim(np.asarray(num, float)), _trim(np.asarray(den, float))
+    num, den = trim(np.asarray(num, float)), trim(np.asarray(den, float))
     d = float(num[0] / den[0]) if num.size == den.size else 0.0
-    rest = _trim(np.polysub(num, d * den)) if d else num
+    rest = trim(np.polysub(num, d * den)) if d else num
     if den.size < 2:
         return d, np.zeros(0, complex), np.zeros(0, complex)
     poles = np.roots(den)
-    split = _separate(poles)
+    split = separate_poles(poles)
     if split is not None:
         den, poles = np.real(np.poly(split)) * den[0], split
     return d, poles.astype(complex), np.polyval(rest, poles) / np.polyval(np.polyder(den), poles)
@@ -158,7 +154,6 @@ def sampled_metrics(t: np.ndarray, y: np.ndarray, final: float, band: float) -> 
     parabolically between samples. The settling time is None when the response is
     still outside the band at the last sample.
     """
-    from controlagent.analysis import _cross_time
 
     band_amp = band * abs(final)
     err = np.abs(y - final) - band_amp
@@ -174,7 +169,7 @@ def sampled_metrics(t: np.ndarray, y: np.ndarray, final: float, band: float) -> 
     ys = y if final > 0 else -y
     level = abs(final)
     return {"settling_time": ts, "overshoot": max(0.0, (_peak(t, ys) / level - 1.0) * 100.0),
-            "rise_time": _rise(t, ys, level, _cross_time)}
+            "rise_time": _rise(t, ys, level, cross_time)}
 
 
 def _peak(t: np.ndarray, ys: np.ndarray) -> float:
@@ -204,3 +199,10 @@ def settled(t: np.ndarray, y: np.ndarray, final: float, band: float) -> bool:
         return False
     ys = y if final > 0 else -y
     return bool(np.max(ys[tail]) <= abs(final) or np.max(ys[tail]) < np.max(ys[~tail]))
+
+
+def cross_time(t: np.ndarray, y: np.ndarray, i: int, level: float) -> float:
+    if i == 0:
+        return float(t[0])
+    t0, t1, y0, y1 = t[i - 1], t[i], y[i - 1], y[i]
+    return float(t0 + (level - y0) * (t1 - t0) / (y1 - y0)) if y1 != y0 else float(t1)

@@ -33,7 +33,7 @@ def short(x: Any, digits: int = 4) -> str:
 
 def tf_short(r: Any, digits: int = 4) -> str:
     """A transfer function as text with ``digits`` significant digits: ``(0.4853s + 0.9513)/(s)``."""
-    from controlagent.plant import poly_to_str
+    from controlagent.rational import poly_to_str
 
     text = f"({poly_to_str(r.num, digits=digits)})/({poly_to_str(r.den, digits=digits)})"
     return text + (f"*exp(-{r.delay:.{digits}g}s)" if getattr(r, "delay", 0) else "")

@@ -24,7 +24,9 @@ import numpy as np
 
 from controlagent.errors import ControllerError
 from controlagent.limits import MAX_BETA, MAX_DEGREE, MAX_OMEGA, MIN_OMEGA
-from controlagent.plant import Plant, Rational, _check_coeffs, _trim, as_plant, system_coeffs
+from controlagent.parse import Parser
+from controlagent.plant import Plant, as_plant, system_coeffs
+from controlagent.rational import Rational, check_coeffs, trim
 
 
 @dataclass(frozen=True)
@@ -46,8 +48,8 @@ class Controller(Rational):
     def from_coeffs(cls, num: Sequence[float], den: Sequence[float]) -> "Controller":
         """A user-given K(s); it must be finite, nonzero and proper."""
         try:
-            n = _trim(_check_coeffs("controller num", num))
-            d = _trim(_check_coeffs("controller den", den))
+            n = trim(check_coeffs("controller num", num))
+            d = trim(check_coeffs("controller den", den))
         except ValueError as exc:
             raise ControllerError(str(exc)) from None
         if not np.any(d):
@@ -137,7 +139,7 @@ def loop_shaping(
             den = np.polymul(den, [1.0, beta_l * omega_l])
         params["beta_l"] = float(beta_l)
     params["Kp"] = float(kp)
-    return Controller(tuple(float(x) for x in _trim(num)), tuple(float(x) for x in den), params)
+    return Controller(tuple(float(x) for x in trim(num)), tuple(float(x) for x in den), params)
 
 
 def as_controller(obj: Any) -> Controller:
@@ -154,12 +156,10 @@ def as_controller(obj: Any) -> Controller:
     if isinstance(obj, Controller):
         return obj
     if isinstance(obj, str):
-        from controlagent.plant import _Parser
-
-        value = _Parser(obj).parse()
+        value = Parser(obj).parse()
         if value.delay:
             raise ControllerError("a controller cannot hold a delay")
-        return Controller.from_coeffs(_trim(value.num), _trim(value.den))
+        return Controller.from_coeffs(trim(value.num), trim(value.den))
     try:
         num, den, delay = system_coeffs(obj, "controller")
     except ValueError as exc:

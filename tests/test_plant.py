@@ -7,7 +7,8 @@ import pytest
 from hypothesis import given, strategies as st
 
 from controlagent.errors import PlantError
-from controlagent.plant import Plant, classify, parse_plant, poly_to_str
+from controlagent.plant import Plant, classify, parse_plant
+from controlagent.rational import poly_to_str
 
 
 @pytest.mark.parametrize("text, num, den, delay", [
