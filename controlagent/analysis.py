@@ -174,7 +174,9 @@ def _horner(coeffs: list[float], x: complex) -> complex:
 
 
 @dataclass(frozen=True)
-class _Loop:
+class Loop:
+    """The open loop ``L(s) = G(s) K(s) exp(-delay s)`` the margin searches evaluate (scalar Horner on lists)."""
+
     num: np.ndarray
     den: np.ndarray
     delay: float
@@ -203,7 +205,7 @@ def _root_scale(p: np.ndarray) -> list[float]:
     return [abs(p[nz[-1]] / p[nz[0]]) ** (1.0 / deg)]
 
 
-def _freq_scale(loop: _Loop, extra: list[float]) -> tuple[float, float, float]:
+def _freq_scale(loop: Loop, extra: list[float]) -> tuple[float, float, float]:
     """Characteristic frequency and a generous [lo, hi] scan range for the loop."""
     mags = _root_scale(loop.num) + _root_scale(loop.den) + [w for w in extra if w > 0]
     if loop.delay:
@@ -214,7 +216,7 @@ def _freq_scale(loop: _Loop, extra: list[float]) -> tuple[float, float, float]:
     return w0, min(mags) / 1e4, max(mags) * 1e4
 
 
-def gain_crossovers(loop: _Loop, w0: float, lo: float, hi: float) -> list[float]:
+def gain_crossovers(loop: Loop, w0: float, lo: float, hi: float) -> list[float]:
     """Every positive w with |L(jw)| = 1 (delay does not change |L|)."""
     n, d = _jw_poly(loop.num, w0), _jw_poly(loop.den, w0)
     nn, dd = np.convolve(n, np.conj(n)).real, np.convolve(d, np.conj(d)).real
@@ -246,7 +248,7 @@ def _scan_if_inconsistent(f, found: list[float], lo: float, hi: float) -> list[f
     return _dedupe(extra)
 
 
-class _Phase:
+class LoopPhase:
     """Continuous (unwrapped) phase of L(jw) in rad for w > 0, built factor by factor.
 
     A left-half-plane root contributes ``arg(jw - r)``, a right-half-plane root
@@ -254,7 +256,7 @@ class _Phase:
     make the phase jump, as they really do.
     """
 
-    def __init__(self, loop: _Loop):
+    def __init__(self, loop: Loop):
         zeros = np.roots(loop.num) if len(loop.num) > 1 else np.array([], dtype=complex)
         poles = np.roots(loop.den) if len(loop.den) > 1 else np.array([], dtype=complex)
         self.roots = np.concatenate([zeros, poles]).astype(complex)
@@ -278,7 +280,7 @@ class _Phase:
         return acc
 
 
-def phase_crossovers(loop: _Loop, w0: float, lo: float, hi: float) -> list[float]:
+def phase_crossovers(loop: Loop, w0: float, lo: float, hi: float) -> list[float]:
     """Every positive w where arg L(jw) = -180 deg (mod 360)."""
     if not loop.delay:
         n, d = _jw_poly(loop.num, w0), _jw_poly(loop.den, w0)
@@ -295,7 +297,7 @@ def phase_crossovers(loop: _Loop, w0: float, lo: float, hi: float) -> list[float
     hi = max(hi, 8 * math.pi / loop.delay)
     n_lin = int(min(20_000, math.ceil(hi * loop.delay / (math.pi / 4)))) + 2
     grid = np.unique(np.concatenate([np.geomspace(lo, hi, 400), np.linspace(lo, hi, n_lin)]))
-    phase = _Phase(loop)
+    phase = LoopPhase(loop)
     turns = (phase.vec(grid) + np.pi) / (2 * np.pi)
     found: list[float] = []
     for i in range(len(grid) - 1):
@@ -337,7 +339,7 @@ def _wrap_pm(phase_deg: float) -> float:
     return (phase_deg % 360.0) - 180.0
 
 
-def margins(loop: _Loop, extra_freqs: list[float] | None = None) -> dict[str, Any]:
+def margins(loop: Loop, extra_freqs: list[float] | None = None) -> dict[str, Any]:
     """Phase and gain margins with every crossover, from the exact frequency response."""
     w0, lo, hi = _freq_scale(loop, extra_freqs or [])
     wcs = gain_crossovers(loop, w0, lo, hi)
@@ -600,7 +602,7 @@ def evaluate(
 
 
 def _evaluate(plant: Plant, controller: Controller, pade_order: int, stability_margin: float) -> Performance:
-    loop = _Loop(_clean(np.convolve(plant.num, controller.num)), _clean(np.convolve(plant.den, controller.den)),
+    loop = Loop(_clean(np.convolve(plant.num, controller.num)), _clean(np.convolve(plant.den, controller.den)),
                  plant.delay)
     m = margins(loop, [controller.params.get("omega_L", 0.0)])
     num, char, model = closed_loop(plant, controller, pade_order)
@@ -651,7 +653,7 @@ def _fastest(plant: Plant, controller: Controller, m: dict[str, Any]) -> float:
     return max([1e-300, *roots, *freqs])
 
 
-def _delayed_times(plant: Plant, controller: Controller, loop: _Loop, m: dict[str, Any],
+def _delayed_times(plant: Plant, controller: Controller, loop: Loop, m: dict[str, Any],
                    pade_model: tuple[np.ndarray, np.ndarray, np.ndarray],
                    notes: list[str]) -> tuple[dict[str, float | None], str]:
     """Time figures of a stable delayed loop from the exact delay (method of steps).
@@ -716,7 +718,7 @@ def _margin_fields(m: dict[str, Any]) -> dict[str, Any]:
                               "gain_margin_lower", "gain_crossovers", "phase_margins", "phase_crossovers")}
 
 
-def _dc_loop_gain(loop: _Loop) -> float:
+def _dc_loop_gain(loop: Loop) -> float:
     """L(0) (real), or inf when L has a pole at the origin."""
     d0, n0 = loop.den[-1], loop.num[-1]
     if d0 == 0:

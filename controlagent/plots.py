@@ -21,7 +21,7 @@ from typing import Any, NamedTuple
 import numpy as np
 from matplotlib.figure import Figure
 
-from controlagent.analysis import SETTLING_BAND, Performance, _Loop, _Phase, closed_loop, step_response
+from controlagent.analysis import SETTLING_BAND, Performance, Loop, LoopPhase, closed_loop, step_response
 from controlagent.loopshape import Controller
 from controlagent.outputs import prepare_dir, save_figure
 from controlagent.plant import Plant
@@ -67,10 +67,10 @@ def _verdict(ok: bool) -> str:
 
 def bode_figure(plant: Plant, controller: Controller, perf: Performance, req: Requirements | None = None) -> Figure:
     """Open-loop Bode plot of L = G K: crossover, margins and the required phase margin marked."""
-    loop = _Loop(np.convolve(plant.num, controller.num), np.convolve(plant.den, controller.den), plant.delay)
+    loop = Loop(np.convolve(plant.num, controller.num), np.convolve(plant.den, controller.den), plant.delay)
     w = _freq_range(perf, plant, controller)
     mag_db = 20 * np.log10(np.abs(loop.resp_vec(w)))
-    phase = _Phase(loop)
+    phase = LoopPhase(loop)
     ph = np.degrees(phase.vec(w))
     ph -= 360.0 * np.floor((ph[0] + 270.0) / 360.0)
     fig = PlotFigure(figsize=(7.5, 6.0))

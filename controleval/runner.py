@@ -240,10 +240,11 @@ def describe_backend(config: RunConfig) -> dict[str, Any]:
                                        base_url=config.base_url, api_key_env=config.api_key_env)
     base_url = None
     if cfg.backend == "openai":
-        from controlagent.llm.openai_http import _safe_url, check_base_url
+        from controlagent.llm.openai_http import check_base_url
+        from controlagent.redact import redact_url
 
         check_base_url(cfg.base_url)
-        base_url = _safe_url(cfg.base_url)
+        base_url = redact_url(cfg.base_url)
     out: dict[str, Any] = {"backend": cfg.backend, "model": cfg.model, "adapter": cfg.adapter,
                            "base_url": base_url, "files": {}}
     if cfg.backend == "llamacpp":
