@@ -86,7 +86,7 @@ def window(value: Any) -> Any:
 
 
 def requirement_arguments(pm: Any, ts: Any, sse: Any, gm: Any, overshoot: Any) -> tuple[Any, ...]:
-    """``(pm, ts, sse, gm, overshoot)`` of :func:`controlagent.api.requirements`, numbers made floats."""
+    """``(pm, ts, sse, gm, overshoot)`` of :func:`controlagent.requirements.requirements`, numbers made floats."""
     return (real("pm", pm), window(ts), optional_real("sse", sse), optional_real("gm", gm),
             optional_real("overshoot", overshoot))
 

@@ -89,7 +89,7 @@ def evaluate(
 ) -> None:
     """Evaluate one controller on a plant against requirements (the Python computation agent)."""
     from controlagent.api import evaluate as run_eval
-    from controlagent.api import requirements
+    from controlagent.requirements import requirements
     from controlagent.loopshape import Controller, loop_shaping
     from controlagent.plant import parse_plant
     from controlagent.report import metrics_table

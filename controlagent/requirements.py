@@ -11,9 +11,11 @@ from __future__ import annotations
 import math
 import numbers
 from dataclasses import asdict, dataclass
+from collections.abc import Mapping
 from typing import Any
 
 from controlagent.analysis import Performance
+from controlagent.arguments import requirement_arguments
 from controlagent.errors import RequirementsError
 
 
@@ -244,3 +246,74 @@ def normalised_errors(perf: Performance, req: Requirements) -> dict[str, float |
     pm, pmin = perf.phase_margin, req.phase_margin_min
     pm_err = (pm - pmin) / pmin * 100 if (pm < pmin and pmin > 0) else 0.0
     return {"settling_time_error": ts_err, "phase_margin_error": pm_err}
+
+
+def requirements(pm: float, ts: tuple[float, float] | str, sse: float | None = None, gm: float | None = None,
+                 overshoot: float | None = None) -> Requirements:
+    """:class:`Requirements` from the short names; ``ts`` is ``(min, max)`` or ``"min:max"`` in seconds.
+
+    >>> requirements(60, "0.5:3").describe()
+    'closed-loop stable, phase margin >= 60 deg, settling time (2%) between 0.5 s and 3 s'
+    """
+    pm, ts, sse, gm, overshoot = requirement_arguments(pm, ts, sse, gm, overshoot)
+    lo, hi = _ts_window(ts)
+    return Requirements(pm, lo, hi, sse, gm, overshoot)
+
+
+#: The short names of :func:`requirements` and the :class:`Requirements` fields they stand for.
+SHORT_NAMES: dict[str, str] = {"pm": "phase_margin_min", "sse": "steadystate_error_max", "gm": "gain_margin_min",
+                               "overshoot": "overshoot_max"}
+
+_FIELDS = ("phase_margin_min", "settling_time_min", "settling_time_max", "steadystate_error_max", "gain_margin_min",
+           "overshoot_max")
+
+
+def requirements_from(value: Requirements | Mapping[str, Any] | None = None, **short: Any) -> Requirements | None:
+    """:class:`Requirements` from a Requirements, a mapping, or keywords; None when none is given.
+
+    A mapping may use the short names (``pm``, ``ts``, ``sse``, ``gm``, ``overshoot``) or
+    the field names (``phase_margin_min``, ...); an unknown or missing name is a
+    :class:`~controlagent.errors.RequirementsError` that lists the known ones.
+
+    >>> requirements_from({"pm": 60, "ts": (1, 3)}).settling_time_max
+    3
+    >>> requirements_from(pm=45, ts="0.5:2").phase_margin_min
+    45
+    """
+    short = {k: v for k, v in short.items() if v is not None}
+    if value is not None and short:
+        raise RequirementsError(f"give the requirements either as one value or as {', '.join(short)}=..., not both")
+    if value is None and not short:
+        return None
+    if isinstance(value, Requirements):
+        return value
+    if value is not None and not isinstance(value, Mapping):
+        raise RequirementsError("requirements must be a Requirements, a mapping such as {'pm': 60, 'ts': (1, 3)}, "
+                                f"or the keywords pm=, ts=; got {type(value).__name__!r}")
+    given = dict(value if value is not None else short)
+    known = set(SHORT_NAMES) | {"ts"} | set(_FIELDS)
+    unknown = sorted(str(k) for k in given if k not in known)
+    if unknown:
+        raise RequirementsError(f"unknown requirement name(s) {', '.join(map(repr, unknown))}; use pm, ts, sse, gm, "
+                                "overshoot (or the Requirements field names)")
+    fields = {SHORT_NAMES.get(k, k): v for k, v in given.items() if k != "ts" and v is not None}
+    if "ts" in given and given["ts"] is not None:
+        if "settling_time_min" in given or "settling_time_max" in given:
+            raise RequirementsError("give the settling-time window as ts or as settling_time_min/max, not both")
+        fields["settling_time_min"], fields["settling_time_max"] = _ts_window(given["ts"])
+    missing = [name for name, f in (("pm", "phase_margin_min"), ("ts", "settling_time_min"),
+                                    ("ts", "settling_time_max")) if f not in fields]
+    if missing:
+        raise RequirementsError(f"requirements need {' and '.join(dict.fromkeys(missing))} "
+                                "(e.g. pm=60, ts=(1, 3))")
+    return Requirements(**fields)
+
+
+def _ts_window(ts: Any) -> tuple[float, float]:
+    if isinstance(ts, str):
+        return parse_ts_window(ts)
+    try:
+        lo, hi = ts
+    except (TypeError, ValueError):
+        raise RequirementsError(f"ts must be (min, max) or 'min:max' in seconds, got {ts!r}") from None
+    return lo, hi

@@ -26,11 +26,12 @@ from typing import Any
 from controlagent.agents.loop import LoopOptions
 from controlagent.agents.proposers import ProposerKind, check_kind_protocol, make_proposer, proposer_kind
 from controlagent.agents.router import Route
-from controlagent.api import Design, requirements
+from controlagent.outcome import Design, design_outcome
 from controlagent.config import ConfigError, load_config
 from controlagent.errors import ControlAgentError
 from controlagent.plant import as_plant
 from controlagent.protocols import DEFAULT, check_protocol
+from controlagent.requirements import requirements
 
 #: The routing choices: ``"computed"`` (from the plant) or ``"llm"`` (ask the model, cross-check).
 ROUTES: tuple[str, ...] = ("computed", "llm")
@@ -257,8 +258,6 @@ class Agent:
                              backend=proposer.backend, model=proposer.model, protocol=self.protocol,
                              **rt.to_dict(), routing=mode, load_seconds=load_s, route_seconds=route_s)
                     result = run_design(g, req, proposer, spec, options, trace=tw, on_iteration=on_iteration)
-        from controlagent.api import design_outcome
-
         return design_outcome(g, req, rt, result, proposer, self.protocol, out_dir, trace_path, load_s, route_s, mode)
 
     def close(self) -> None:
