@@ -26,3 +26,7 @@ class RequirementsError(ControlAgentError):
 
 class EvaluationError(ControlAgentError):
     """A loop the evaluator cannot measure within its limits (numerically or in time)."""
+
+
+class ModelError(ControlAgentError):
+    """A model is unknown, missing, or its file does not match the registry."""

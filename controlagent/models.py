@@ -8,7 +8,7 @@ GGUF files and LoRA adapters and is merged over it by name.
 Every file is checked against its registry sha256 before first use. Hashing a 100 MB
 file takes a while, so a successful check is remembered in ``verified.json`` in the cache
 folder, keyed by path, size and modification time: touching or replacing the file makes
-it be hashed again.
+it be hashed again (:mod:`controlagent.file_checks`).
 """
 
 from __future__ import annotations
@@ -20,7 +20,6 @@ import json
 import logging
 import os
 import re
-import threading
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -29,20 +28,15 @@ import tomllib
 
 from controlagent import protocols
 from controlagent.config import cache_dir, config_dir, read_settings_text
-from controlagent.errors import ControlAgentError
-from controlagent.gguf_header import GGUFError, describe
+from controlagent.errors import ModelError
+from controlagent.file_checks import BLOCK, check_gguf, file_sha256, gguf_kind, remember, remembered, sha256_file, verify_file
 
 SHIPPED_REGISTRY = "registry.toml"
 USER_REGISTRY = "models.toml"
 KINDS = ("model", "adapter")
 _NAME = re.compile(r"^[A-Za-z0-9][A-Za-z0-9._-]*$")
-_BLOCK = 1 << 20
 
 logger = logging.getLogger("controlagent.models")
-
-
-class ModelError(ControlAgentError):
-    """A model is unknown, missing, or its file does not match the registry."""
 
 
 @dataclass(frozen=True)
@@ -315,7 +309,7 @@ def status(entry: ModelEntry) -> str:
     if path is not None and path.is_file():
         if path.stat().st_size != entry.size:
             return "changed"
-        return "verified" if _remembered(path, entry.sha256) else "present"
+        return "verified" if remembered(path, entry.sha256) else "present"
     if entry.source_kind == "chunks" and all(package_file(p.removeprefix("package:")) for p in entry.parts):
         return "assemble"
     return "missing"
@@ -345,123 +339,6 @@ def ensure_file(entry: ModelEntry, *, force: bool = False) -> Path:
         raise ModelError(f"model {entry.name!r}: file not found at {path or entry.source}{hint}")
     verify_file(path, entry.sha256, entry.size, label=entry.name, force=force)
     return path
-
-
-def verify_file(
-    path: Path, sha256: str, size: int | None = None, *, label: str | None = None, force: bool = False
-) -> None:
-    """Check `path` against an expected size and sha256.
-
-    The file is hashed on its first check in each process (a file hashed earlier in
-    this process is trusted while its inode, size, mtime and ctime are unchanged); the
-    record in the cache folder only feeds ``models list``. `force` hashes again.
-
-    Raises
-    ------
-    ModelError
-        On any mismatch; the message names the file and both hashes.
-    """
-    name = label or path.name
-    actual_size = path.stat().st_size
-    if size is not None and actual_size != size:
-        raise ModelError(
-            f"model {name!r}: {path} has {actual_size} bytes but the registry expects {size}; "
-            "the file is corrupted or was replaced, refusing to load it"
-        )
-    if not force and _hashed_here.get(_identity(path)) == sha256:
-        if not _remembered(path, sha256):
-            _remember(path, sha256)
-        return
-    digest = file_sha256(path, force=True)
-    if digest != sha256:
-        _forget(path)
-        raise ModelError(
-            f"model {name!r}: sha256 of {path} is {digest}, the registry expects {sha256}; "
-            "the file is corrupted or was replaced, refusing to load it"
-        )
-    _remember(path, digest)
-
-
-def sha256_file(path: Path) -> str:
-    """The hex sha256 of a file, read in 1 MiB blocks."""
-    digest = hashlib.sha256()
-    with path.open("rb") as handle:
-        while block := handle.read(_BLOCK):
-            digest.update(block)
-    return digest.hexdigest()
-
-
-_record_lock = threading.Lock()
-#: sha256 of the files hashed in this process, by :func:`_identity`.
-_hashed_here: dict[tuple[Any, ...], str] = {}
-
-
-def _identity(path: Path) -> tuple[Any, ...]:
-    info = path.stat()
-    return (str(path.resolve()), info.st_dev, info.st_ino, info.st_size, info.st_mtime_ns, info.st_ctime_ns)
-
-
-def file_sha256(path: Path, *, force: bool = False) -> str:
-    """The sha256 of `path`, hashed once per process while the file is unchanged."""
-    key = _identity(path)
-    if force or key not in _hashed_here:
-        _hashed_here[key] = sha256_file(path)
-    return _hashed_here[key]
-
-
-def _record_file() -> Path:
-    return cache_dir() / "verified.json"
-
-
-def _fingerprint(path: Path) -> dict[str, Any]:
-    info = path.stat()
-    return {"size": info.st_size, "mtime_ns": info.st_mtime_ns, "ctime_ns": info.st_ctime_ns}
-
-
-def _read_record() -> dict[str, Any]:
-    try:
-        data = json.loads(_record_file().read_text("utf-8"))
-    except (OSError, ValueError):
-        return {}
-    return data if isinstance(data, dict) else {}
-
-
-def _remembered(path: Path, sha256: str) -> bool:
-    """True when `path` was hashed to `sha256` and has not changed since."""
-    seen = _read_record().get(str(path.resolve()))
-    return isinstance(seen, dict) and seen == {**_fingerprint(path), "sha256": sha256}
-
-
-def _remember(path: Path, sha256: str) -> None:
-    """Record a successful hash check of `path` (best effort: a read-only cache is fine)."""
-    _hashed_here[_identity(path)] = sha256
-    _update_record(str(path.resolve()), {**_fingerprint(path), "sha256": sha256})
-
-
-def _forget(path: Path) -> None:
-    """Drop every record of `path` after a failed check."""
-    for key in [k for k in _hashed_here if k[0] == str(path.resolve())]:
-        del _hashed_here[key]
-    _update_record(str(path.resolve()), None)
-
-
-def _update_record(key: str, value: dict[str, Any] | None) -> None:
-    with _record_lock:
-        record = _read_record()
-        if value is None:
-            if key not in record:
-                return
-            del record[key]
-        else:
-            record[key] = value
-        target = _record_file()
-        try:
-            target.parent.mkdir(parents=True, exist_ok=True)
-            temporary = target.with_name(f"{target.name}.{os.getpid()}.tmp")
-            temporary.write_text(json.dumps(record, indent=1, sort_keys=True), "utf-8")
-            os.replace(temporary, target)
-        except OSError:
-            pass
 
 
 def _assembled(entry: ModelEntry, *, force: bool) -> Path:
@@ -494,7 +371,7 @@ def _assemble(entry: ModelEntry) -> Path:
         with temporary.open("wb") as out:
             for source in sources:
                 with source.open("rb") as handle:  # type: ignore[union-attr]
-                    while block := handle.read(_BLOCK):
+                    while block := handle.read(BLOCK):
                         digest.update(block)
                         out.write(block)
         if digest.hexdigest() != entry.sha256:
@@ -505,7 +382,7 @@ def _assemble(entry: ModelEntry) -> Path:
         os.replace(temporary, target)
     finally:
         temporary.unlink(missing_ok=True)
-    _remember(target, entry.sha256)
+    remember(target, entry.sha256)
     return target
 
 
@@ -535,7 +412,7 @@ def resolve_model(name_or_path: str | Path | None, registry: Registry | None = N
         )
     path = Path(key).expanduser()
     if path.is_file():
-        _check_gguf(path)
+        check_gguf(path)
         path = path.resolve()
         for entry in registry.entries.values():
             located = locate(entry)
@@ -558,22 +435,6 @@ def chat_template_text(entry: ModelEntry) -> str | None:
             raise ModelError(f"model {entry.name!r}: chat template {entry.chat_template!r} is not shipped")
         return shipped.read_text("utf-8")
     return read_settings_text(candidate, f"chat template of model {entry.name!r}", ModelError)
-
-
-_described: dict[tuple[Any, ...], tuple[str, str | None]] = {}
-
-
-def gguf_kind(path: Path) -> tuple[str, str | None]:
-    """``(kind, architecture)`` from the GGUF metadata of `path` (see :func:`controlagent.gguf_header.describe`)."""
-    try:
-        key = _identity(path)
-        if key not in _described:
-            _described[key] = describe(path)
-        return _described[key]
-    except GGUFError as exc:
-        raise ModelError(str(exc)) from None
-    except OSError as exc:
-        raise ModelError(f"cannot read {path}: {exc.strerror or exc}") from None
 
 
 def check_model_file(model: ResolvedModel) -> None:
@@ -599,13 +460,6 @@ def check_adapter_file(adapter: ResolvedModel, base: ResolvedModel | None) -> No
     if architecture and base_architecture and architecture != base_architecture:
         raise ModelError(f"adapter {adapter.name!r} is for a {architecture!r} model, but {base.name!r} is a "
                          f"{base_architecture!r} model")
-
-
-def _check_gguf(path: Path) -> None:
-    """Refuse a file that does not start with the GGUF magic bytes."""
-    with path.open("rb") as handle:
-        if handle.read(4) != b"GGUF":
-            raise ModelError(f"{path} is not a GGUF file")
 
 
 def add_model(
@@ -644,7 +498,7 @@ def add_model(
     file = Path(path).expanduser()
     if not file.is_file():
         raise ModelError(f"no such file: {file}")
-    _check_gguf(file)
+    check_gguf(file)
     kind, architecture = gguf_kind(file)
     if adapter_for is not None:
         base = registry.get(adapter_for)
@@ -679,7 +533,7 @@ def add_model(
         origin="user",
     )
     _write_user_entry(registry.user_file, entry)
-    _remember(file, digest)
+    remember(file, digest)
     return entry
 
 

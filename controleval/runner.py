@@ -214,7 +214,8 @@ def _versions() -> dict[str, str]:
 
 
 def _file_entry(name: str, path: Path) -> dict[str, str]:
-    from controlagent.models import file_sha256, load_registry
+    from controlagent.file_checks import file_sha256
+    from controlagent.models import load_registry
 
     entry = load_registry().entries.get(name)
     return {"name": name, "path": str(path), "sha256": entry.sha256 if entry is not None else file_sha256(path)}

@@ -169,7 +169,7 @@ def provenance(name: str, adapter: str | Path, checkpoint: str | Path) -> dict[s
     ``segments`` (start step, end step, seconds), the last ten training losses, and the
     validation loss at each checkpoint (``val_losses``) and at the end (``final_val_loss``).
     """
-    from controlagent.models import sha256_file
+    from controlagent.file_checks import sha256_file
 
     meta = json.loads((Path(checkpoint) / META).read_text("utf-8"))
     stats = (meta.get("dataset") or {}).get("stats") or {}

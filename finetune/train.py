@@ -328,7 +328,7 @@ def _init_file(recipe: Recipe) -> Path | None:
 
 def _init_record(recipe: Recipe) -> dict[str, Any] | None:
     """Which adapter a run started from (name and sha256), for the provenance."""
-    from controlagent.models import sha256_file
+    from controlagent.file_checks import sha256_file
 
     path = _init_file(recipe)
     return {"adapter": recipe.init_adapter, "sha256": sha256_file(path)} if path else None
@@ -360,7 +360,7 @@ def initialise(model: Any, recipe: Recipe) -> None:
 
 
 def _meta(recipe: Recipe, resolved: Any, model: Any, step: int, history: History) -> dict[str, Any]:
-    from controlagent.models import sha256_file
+    from controlagent.file_checks import sha256_file
 
     cfg = model.config
     stats = Path(recipe.dataset) / "stats.json"

@@ -13,7 +13,7 @@ import tomllib
 from llm_fixtures import GEMMA, SMOLLM2, isolated_home, needs_gemma, needs_llama_cpp, smollm2_file, write_gguf
 from typer.testing import CliRunner
 
-from controlagent import models
+from controlagent import file_checks, models
 from controlagent.cli import app
 from controlagent.models import ModelError, add_model, dump_toml, ensure_file, load_registry, resolve_model, status
 
@@ -59,8 +59,8 @@ def test_verification_is_remembered_until_the_file_changes(
     add_model("mine", file)
     entry = load_registry().get("mine")
     calls: list[Path] = []
-    original = models.sha256_file
-    monkeypatch.setattr(models, "sha256_file", lambda path: calls.append(path) or original(path))
+    original = file_checks.sha256_file
+    monkeypatch.setattr(file_checks, "sha256_file", lambda path: calls.append(path) or original(path))
     ensure_file(entry)
     assert calls == []
     os.utime(file, ns=(1, 1))

@@ -365,7 +365,7 @@ def test_run_directory_never_writes_through_a_symlink(tmp_path: Path) -> None:
 # ----------------------------------------------------------------------------- 5. model integrity
 
 def test_tampered_model_with_restored_size_and_mtime_is_refused(isolated_home: Path) -> None:  # noqa: F811
-    from controlagent import models
+    from controlagent import file_checks, models
 
     file = write_gguf(isolated_home / "mine.gguf")
     clean(runner.invoke(app, ["models", "add", "mine", str(file)]), (0,))
@@ -377,7 +377,7 @@ def test_tampered_model_with_restored_size_and_mtime_is_refused(isolated_home: P
     os.utime(file, ns=(info.st_atime_ns, info.st_mtime_ns))
     with pytest.raises(models.ModelError, match="sha256"):
         models.resolve_model("mine")
-    models._hashed_here.clear()  # a fresh process knows nothing either
+    file_checks._hashed_here.clear()  # a fresh process knows nothing either
     with pytest.raises(models.ModelError, match="sha256"):
         models.resolve_model("mine")
     assert "sha256" in clean(runner.invoke(app, ["models", "verify", "mine"]), (1,))
