@@ -21,7 +21,8 @@ from typing import Any, NamedTuple
 import numpy as np
 from matplotlib.figure import Figure
 
-from controlagent.analysis import SETTLING_BAND, Performance, Loop, LoopPhase, closed_loop, step_response
+from controlagent.analysis import SETTLING_BAND, Performance, closed_loop, step_response
+from controlagent.margins import Loop, LoopPhase
 from controlagent.loopshape import Controller
 from controlagent.outputs import prepare_dir, save_figure
 from controlagent.plant import Plant

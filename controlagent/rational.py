@@ -24,6 +24,11 @@ def trim(coeffs: np.ndarray) -> np.ndarray:
     return coeffs[nz[0]:] if nz.size else coeffs[-1:]
 
 
+def lpad(p: np.ndarray, size: int) -> np.ndarray:
+    """Left-pad coefficients with zeros to ``size`` (same polynomial, more leading zeros)."""
+    return p if p.size == size else np.concatenate([np.zeros(size - p.size), p])
+
+
 def check_coeffs(name: str, values: Iterable[Any]) -> np.ndarray:
     """Turn a list of numbers into a float array, rejecting non-numbers and NaN/inf."""
     out = []

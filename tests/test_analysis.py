@@ -153,7 +153,7 @@ def test_multiple_gain_crossovers_near_a_lightly_damped_resonance():
 
 def test_phase_margin_uses_wrapped_convention_not_signed_minimum():
     """A crossover at L = 1∠+14° wraps to -166°, which is far from -1, not the worst."""
-    from controlagent.analysis import _wrap_pm
+    from controlagent.margins import _wrap_pm
 
     assert _wrap_pm(14.0) == pytest.approx(-166.0)
     assert _wrap_pm(-120.0) == pytest.approx(60.0)
