@@ -17,10 +17,9 @@ import typer
 
 from controlagent import cli_options as opt
 from controlagent.cli_models import models_app
-from controlagent.errors import ControlAgentError
 from controlagent.finetune.cli import finetune_app
 from controleval.cli import eval_app
-from controlagent.cli_errors import cli_command, set_debug
+from controlagent.cli_errors import cli_command, fail, set_debug
 from controlagent.outputs import out_dir_arg, prepare_dir
 
 app = typer.Typer(
@@ -49,12 +48,6 @@ def _main(version: bool = typer.Option(False, "--version", callback=_version, is
     set_debug(debug)
 
 
-def fail(message: str, code: int = 2) -> None:
-    """Print a user-facing error to stderr and exit without a traceback."""
-    typer.echo(f"error: {message}", err=True)
-    raise typer.Exit(code)
-
-
 def parse_coeffs(text: str, name: str) -> list[float]:
     """Coefficients typed as ``1,2,3``, ``1 2 3`` or ``[1, 2, 3]``."""
     body = text.strip().strip("[]")
@@ -65,7 +58,6 @@ def parse_coeffs(text: str, name: str) -> list[float]:
         return [float(p) for p in parts]
     except ValueError:
         fail(f"{name} must be a list of numbers like 1,2,3; got {text!r}")
-        raise
 
 
 @app.command()
@@ -94,24 +86,20 @@ def evaluate(
     from controlagent.plant import parse_plant
     from controlagent.report import metrics_table
 
-    try:
-        g, req = parse_plant(plant), requirements(pm, ts, sse, gm, overshoot)
-        if plot is not None:
-            prepare_dir(plot, "--plot directory")
-        if num is not None or den is not None:
-            if num is None or den is None:
-                fail("give both --num and --den for your own controller")
-            if omega_l is not None or beta_b is not None or beta_l is not None:
-                fail("give either the loop-shaping knobs (--omega-l/--beta-b/--beta-l) or --num/--den, not both")
-            k = Controller.from_coeffs(parse_coeffs(num, "--num"), parse_coeffs(den, "--den"))
-        else:
-            if omega_l is None or beta_b is None:
-                fail("give --omega-l and --beta-b (and --beta-l for a lead), or your own --num/--den")
-            k = loop_shaping(g, omega_l, beta_b, beta_l)
-        result = run_eval(g, k, req, pade_order=pade_order)
-    except ControlAgentError as exc:
-        fail(str(exc))
-        return
+    g, req = parse_plant(plant), requirements(pm, ts, sse, gm, overshoot)
+    if plot is not None:
+        prepare_dir(plot, "--plot directory")
+    if num is not None or den is not None:
+        if num is None or den is None:
+            fail("give both --num and --den for your own controller")
+        if omega_l is not None or beta_b is not None or beta_l is not None:
+            fail("give either the loop-shaping knobs (--omega-l/--beta-b/--beta-l) or --num/--den, not both")
+        k = Controller.from_coeffs(parse_coeffs(num, "--num"), parse_coeffs(den, "--den"))
+    else:
+        if omega_l is None or beta_b is None:
+            fail("give --omega-l and --beta-b (and --beta-l for a lead), or your own --num/--den")
+        k = loop_shaping(g, omega_l, beta_b, beta_l)
+    result = run_eval(g, k, req, pade_order=pade_order)
     perf = result.metrics
     plots = {}
     if plot is not None:
@@ -176,14 +164,10 @@ def design(
     from controlagent.report import metrics_table
 
     say = (lambda m: typer.echo(m, err=True)) if as_json else typer.echo
-    try:
-        d = run_design(plant, pm=pm, ts=ts, sse=sse, gm=gm, overshoot=overshoot, backend=backend, model=model,
-                       adapter=adapter, base_url=base_url, api_key_env=api_key_env, max_iter=max_iter, seed=seed,
-                       temperature=temperature, compact=compact, protocol=protocol,
-                       route=route, trust_router=trust_router, out=out, progress=say)
-    except ControlAgentError as exc:
-        fail(str(exc))
-        return
+    d = run_design(plant, pm=pm, ts=ts, sse=sse, gm=gm, overshoot=overshoot, backend=backend, model=model,
+                   adapter=adapter, base_url=base_url, api_key_env=api_key_env, max_iter=max_iter, seed=seed,
+                   temperature=temperature, compact=compact, protocol=protocol,
+                   route=route, trust_router=trust_router, out=out, progress=say)
     if as_json:
         typer.echo(json.dumps(d.to_dict(), indent=2))
     else:

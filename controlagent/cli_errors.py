@@ -22,7 +22,7 @@ import functools
 import os
 import traceback
 from collections.abc import Callable
-from typing import Any, TypeVar
+from typing import Any, NoReturn, TypeVar
 
 import typer
 
@@ -44,6 +44,22 @@ def set_debug(on: bool) -> None:
 def debugging() -> bool:
     """Whether tracebacks are shown (``--debug`` or ``CONTROLAGENT_DEBUG=1``)."""
     return _debug or os.environ.get("CONTROLAGENT_DEBUG", "") not in ("", "0")
+
+
+class UsageError(ControlAgentError):
+    """A command line the command refuses: a flag's value, or flags missing or at odds."""
+
+
+def fail(message: str) -> NoReturn:
+    """Refuse the command line; :func:`cli_command` prints ``error: message`` and exits 2."""
+    raise UsageError(message)
+
+
+def input_error(exc: ValueError) -> NoReturn:
+    """Raise ``exc`` as an input error: a plain :class:`ValueError` of a command's inputs is the user's too."""
+    if isinstance(exc, ControlAgentError):
+        raise exc
+    raise UsageError(str(exc)) from exc
 
 
 def describe(exc: BaseException) -> str:

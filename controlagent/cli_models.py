@@ -2,8 +2,6 @@
 
 from __future__ import annotations
 
-import contextlib
-from collections.abc import Iterator
 from pathlib import Path
 from typing import Annotated
 
@@ -13,16 +11,6 @@ from controlagent.cli_errors import cli_command
 from controlagent.errors import ControlAgentError
 
 models_app = typer.Typer(help="Model registry: list, verify, locate and add GGUF models.", no_args_is_help=True)
-
-
-@contextlib.contextmanager
-def _user_errors() -> Iterator[None]:
-    """Print a user error as one line on stderr and exit 2, instead of a traceback."""
-    try:
-        yield
-    except ControlAgentError as exc:
-        typer.echo(f"error: {exc}", err=True)
-        raise typer.Exit(2) from None
 
 
 def _size(size: int) -> str:
@@ -36,9 +24,8 @@ def list_models() -> None:
     from controlagent.config import load_config
     from controlagent.models import load_registry, package_file, status
 
-    with _user_errors():
-        registry = load_registry()
-        default = load_config().model or registry.default
+    registry = load_registry()
+    default = load_config().model or registry.default
     rows = [("", "NAME", "KIND", "SIZE", "SOURCE", "STATE")]
     for entry in sorted(registry.entries.values(), key=lambda e: (e.kind, e.name)):
         kind = entry.kind if entry.kind == "model" else f"adapter({entry.base})"
@@ -72,9 +59,8 @@ def verify(
     """Hash model files and compare them with the registry; exit 1 on any mismatch."""
     from controlagent.models import ensure_file, load_registry, status
 
-    with _user_errors():
-        registry = load_registry()
-        entries = [registry.get(name)] if name else sorted(registry.entries.values(), key=lambda e: e.name)
+    registry = load_registry()
+    entries = [registry.get(name)] if name else sorted(registry.entries.values(), key=lambda e: e.name)
     failed = False
     for entry in entries:
         state = status(entry)
@@ -98,8 +84,7 @@ def path(name: Annotated[str, typer.Argument(help="Registry name or GGUF path.",
     """Print a model's verified file path (assembling it first when needed)."""
     from controlagent.models import resolve_model
 
-    with _user_errors():
-        typer.echo(str(resolve_model(name).path))
+    typer.echo(str(resolve_model(name).path))
 
 
 @models_app.command("add")
@@ -118,7 +103,6 @@ def add(
     """Register your own GGUF model or LoRA adapter (hashed now, checked before each use)."""
     from controlagent.models import add_model
 
-    with _user_errors():
-        entry = add_model(name, file, chat_template=chat_template, adapter_for=adapter_for, replace=replace)
+    entry = add_model(name, file, chat_template=chat_template, adapter_for=adapter_for, replace=replace)
     what = f"adapter for {entry.base}" if entry.base else "model"
     typer.echo(f"added {what} {entry.name}: {_size(entry.size)}, sha256 {entry.sha256}")

@@ -13,17 +13,11 @@ from typing import List, Optional
 import typer
 
 from controlagent import cli_options as opt
-from controlagent.cli_errors import cli_command
-from controlagent.errors import ControlAgentError
+from controlagent.cli_errors import cli_command, fail
 from controlagent.outputs import out_dir_arg, out_file_arg
 
 eval_app = typer.Typer(help="Run the ControlEval benchmark and report its scores.", no_args_is_help=True,
                        add_completion=False)
-
-
-def _fail(message: str, code: int = 2) -> None:
-    typer.echo(f"error: {message}", err=True)
-    raise typer.Exit(code)
 
 
 def parse_types(text: Optional[str]) -> Optional[list[str]]:
@@ -32,7 +26,7 @@ def parse_types(text: Optional[str]) -> Optional[list[str]]:
         return None
     names = [t.strip() for t in text.split(",")]
     if not any(names) or not all(names):
-        _fail(f"--types must name task types separated by commas, got {text!r}")
+        fail(f"--types must name task types separated by commas, got {text!r}")
     return names
 
 
@@ -90,9 +84,6 @@ def run_command(
     except KeyboardInterrupt:
         typer.echo(f"\ninterrupted; rerun the same command to resume {out}", err=True)
         raise typer.Exit(130) from None
-    except ControlAgentError as exc:
-        _fail(str(exc))
-        return
     typer.echo(f"{summary.done} row(s) run, {summary.skipped} already done, {summary.total} in all; "
                f"results: {out / 'results.jsonl'}")
 
@@ -106,11 +97,7 @@ def report_command(
     """Write a markdown report (paper-style tables, plots beside it) for one or more runs."""
     from controleval.report import write_report
 
-    try:
-        path = write_report(runs, out)
-    except ControlAgentError as exc:
-        _fail(str(exc))
-        return
+    path = write_report(runs, out)
     typer.echo(f"report: {path}")
 
 
@@ -125,12 +112,8 @@ def compare_command(
     from controleval.compare import write_comparison
 
     if len(runs) < 2:
-        _fail("give at least two run directories to compare")
-    try:
-        result = write_comparison(runs, out)
-    except ControlAgentError as exc:
-        _fail(str(exc))
-        return
+        fail("give at least two run directories to compare")
+    result = write_comparison(runs, out)
     for line in result.warnings:
         typer.echo(f"warning: {line}", err=True)
     typer.echo(result.text)

@@ -7,21 +7,15 @@ from __future__ import annotations
 
 import json
 from pathlib import Path
-from typing import List, NoReturn, Optional
+from typing import List, Optional
 
 import typer
 
-from controlagent.cli_errors import cli_command
-from controlagent.errors import ControlAgentError
+from controlagent.cli_errors import cli_command, fail, input_error
 from controlagent.protocols import DEFAULT, PAPER, get as get_protocol
 
 finetune_app = typer.Typer(help="Fine-tune small local models with LoRA on the expert's design traces.",
                            no_args_is_help=True)
-
-
-def _fail(exc: Exception) -> NoReturn:
-    typer.echo(f"error: {exc}", err=True)
-    raise typer.Exit(2)
 
 
 def _seeds(text: str) -> list[int]:
@@ -29,7 +23,7 @@ def _seeds(text: str) -> list[int]:
     try:
         return [int(x) for x in text.split(",") if x.strip()]
     except ValueError:
-        _fail(ValueError(f"--seeds must be comma-separated integers, got {text!r}"))
+        fail(f"--seeds must be comma-separated integers, got {text!r}")
 
 
 @finetune_app.command("teacher")
@@ -63,8 +57,8 @@ def teacher_command(
                              perturb=perturb, progress=not quiet, protocol=protocol, teacher=teacher,
                              engineering=engineering):
             typer.echo(str(d))
-    except (ControlAgentError, ValueError) as exc:
-        _fail(exc)
+    except ValueError as exc:
+        input_error(exc)
 
 
 @finetune_app.command("collect")
@@ -111,8 +105,8 @@ def collect_command(
         for d in run_agent(seed_list, out, config, types=chosen, limit=limit, trials=trials, workers=workers,
                            engineering=engineering, progress=not quiet):
             typer.echo(str(d))
-    except (ControlAgentError, ValueError) as exc:
-        _fail(exc)
+    except ValueError as exc:
+        input_error(exc)
 
 
 @finetune_app.command("data")
@@ -132,10 +126,7 @@ def data_command(
     """
     from controlagent.finetune.data import build_dataset
 
-    try:
-        stats = build_dataset(runs, out, include_failed=include_failed, validation=validation, seed=seed, keep=keep)
-    except ControlAgentError as exc:
-        _fail(exc)
+    stats = build_dataset(runs, out, include_failed=include_failed, validation=validation, seed=seed, keep=keep)
     typer.echo(json.dumps({k: stats[k] for k in ("train", "validation")}, indent=2))
 
 
@@ -164,8 +155,6 @@ def train_command(
     except KeyboardInterrupt:
         typer.echo("interrupted; continue with the same command and --resume", err=True)
         raise typer.Exit(130) from None
-    except ControlAgentError as exc:
-        _fail(exc)
 
 
 @finetune_app.command("export")
@@ -180,16 +169,13 @@ def export_command(
     """Write the LoRA as a GGUF adapter for llama.cpp (for --adapter, or llama.cpp's lora_path), with provenance."""
     from controlagent.finetune.export import export, register, write_provenance
 
-    try:
-        path = export(checkpoint, out, dtype)
-        typer.echo(str(path))
-        if register_as:
-            register(register_as, path, checkpoint, replace=replace)
-            typer.echo(f"registered {register_as}")
-        else:
-            write_provenance(path.stem, path, checkpoint)
-    except ControlAgentError as exc:
-        _fail(exc)
+    path = export(checkpoint, out, dtype)
+    typer.echo(str(path))
+    if register_as:
+        register(register_as, path, checkpoint, replace=replace)
+        typer.echo(f"registered {register_as}")
+    else:
+        write_provenance(path.stem, path, checkpoint)
 
 
 @finetune_app.command("eval")
@@ -234,43 +220,31 @@ def eval_command(
     if adapter is None:
         from controlagent.models import load_registry
 
-        try:
-            registry = load_registry()
-        except ControlAgentError as exc:
-            _fail(exc)
-            return
+        registry = load_registry()
         adapter = registry.shipped_adapter(protocol)
         if adapter is None:
-            _fail(ControlAgentError(f"the registry has no shipped {protocol}-protocol adapter; name one with --adapter"))
+            fail(f"the registry has no shipped {protocol}-protocol adapter; name one with --adapter")
             return
     plan: list[tuple[str, RunConfig]] = []
     loop = dict(max_iter=max_iter, compact=True, protocol=protocol)
     if not skip_base:
         plan.append(("base", RunConfig("controlagent", "llamacpp", model, "none", **loop)))
     plan.append(("adapter", RunConfig("controlagent", "llamacpp", model, adapter, **loop)))
-    try:
-        for m in (x.strip() for x in reference.split(",")):
-            if m:
-                plan.append((m, RunConfig(m, protocol=protocol if protocol in get_method(m).protocols else None)))
-        task_set = load_task_set(tasks)
-        for name, config in plan:
-            config.check()
-            if not quiet:
-                typer.echo(f"== {name}", err=True)
-            run(task_set, config, out / name, types=selected, limit=limit, workers=workers, command=sys.argv,
-                progress=None if quiet else sys.stderr)
-        text = compare([out / name for name, _ in plan], paper=("ControlAgent",))
-    except ControlAgentError as exc:
-        _fail(exc)
-        return
+    for m in (x.strip() for x in reference.split(",")):
+        if m:
+            plan.append((m, RunConfig(m, protocol=protocol if protocol in get_method(m).protocols else None)))
+    task_set = load_task_set(tasks)
+    for name, config in plan:
+        config.check()
+        if not quiet:
+            typer.echo(f"== {name}", err=True)
+        run(task_set, config, out / name, types=selected, limit=limit, workers=workers, command=sys.argv,
+            progress=None if quiet else sys.stderr)
+    text = compare([out / name for name, _ in plan], paper=("ControlAgent",))
     (out / "compare.md").write_text(text, encoding="utf-8")
     typer.echo(text)
     if record:
         from controlagent.finetune.export import record_scores
 
-        try:
-            path = record_scores(adapter, {name: out / name for name, _ in plan}, sys.argv, out.name)
-        except (ControlAgentError, OSError) as exc:
-            _fail(exc)
-            return
+        path = record_scores(adapter, {name: out / name for name, _ in plan}, sys.argv, out.name)
         typer.echo(f"scores recorded in {path}")

@@ -57,6 +57,17 @@ def test_bad_input_gives_clear_error_without_traceback(args, message):
     assert "Traceback" not in res.output
 
 
+@pytest.mark.parametrize("args", [
+    ["evaluate", "1/(s+", "--omega-l", "1", "--beta-b", "1", "--pm", "45", "--ts", "0:1"],  # a library error
+    ["evaluate", "1/(s+1)", "--pm", "45", "--ts", "0:1"],  # a command-line error
+    ["eval", "compare", "only-one"],
+])
+def test_debug_shows_the_traceback_of_every_error(args):
+    res = runner.invoke(app, ["--debug", *args])
+    assert res.exit_code == 2
+    assert "Traceback" in res.output and "error: " in res.output
+
+
 def test_console_script_runs_and_help_is_light():
     out = subprocess.run([sys.executable, "-m", "controlagent.cli", "evaluate", *DEMO],
                          capture_output=True, text=True, timeout=60)
