@@ -1,6 +1,5 @@
 """`controlagent eval compare`: N runs side by side, the bar chart, protocol labels, warnings."""
 
-# ruff: noqa: F401, F811  (pytest fixtures are imported from llm_fixtures by name)
 
 from __future__ import annotations
 
@@ -11,7 +10,7 @@ from collections import defaultdict
 from pathlib import Path
 
 import pytest
-from llm_fixtures import KEY_ENV, LlamaServer, llama_server, llm_dirs
+from llm_fixtures import KEY_ENV, LlamaServer
 from typer.testing import CliRunner
 
 from controleval.cli import eval_app

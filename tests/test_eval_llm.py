@@ -9,14 +9,14 @@ from typer.testing import CliRunner
 from controleval.cli import eval_app
 from controleval.generate import generate
 from controleval.tasks import save_tasks
-from llm_fixtures import llm_dirs, needs_llama_cpp  # noqa: F401
+from llm_fixtures import needs_llama_cpp
 
 runner = CliRunner()
 TYPES = "first_order_stable_fast,first_order_unstable"
 
 
 @pytest.mark.llm
-def test_controlagent_with_the_embedded_model_runs_and_reports(llm_dirs, tmp_path):  # noqa: F811
+def test_controlagent_with_the_embedded_model_runs_and_reports(llm_dirs, tmp_path):
     needs_llama_cpp()
     save_tasks(generate(0, n=1), tmp_path / "tasks")
     out = tmp_path / "run"

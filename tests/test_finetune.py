@@ -1,6 +1,5 @@
 """Fine-tuning: teacher traces → SFT dataset → LoRA steps → GGUF adapter → llama.cpp."""
 
-# ruff: noqa: F401, F811  (pytest fixtures are imported from llm_fixtures by name)
 
 from __future__ import annotations
 
@@ -8,7 +7,7 @@ import json
 from pathlib import Path
 
 import pytest
-from llm_fixtures import GEMMA, SMOLLM2, isolated_home, needs_gemma, needs_llama_cpp
+from llm_fixtures import GEMMA, SMOLLM2, needs_gemma, needs_llama_cpp
 
 from controlagent.finetune.data import Example, FinetuneError, dedupe, run_teacher, split_by_task
 
@@ -311,7 +310,7 @@ def test_distillation_from_an_endpoint_to_a_local_adapter(isolated_home: Path, m
     import sys
     import time
 
-    from llm_fixtures import _wait_ready, free_port, stop
+    from llm_fixtures import free_port, stop, wait_ready
     from typer.testing import CliRunner
 
     from controlagent.cli import app
@@ -328,7 +327,7 @@ def test_distillation_from_an_endpoint_to_a_local_adapter(isolated_home: Path, m
                                   env={**__import__("os").environ, "API_KEY": secret})
     base_url = f"http://127.0.0.1:{port}/v1"
     try:
-        _wait_ready(server, base_url, secret, log, deadline=time.monotonic() + 90)
+        wait_ready(server, base_url, secret, log, deadline=time.monotonic() + 90)
         monkeypatch.setenv("TEACHER_KEY", secret)
         runner = CliRunner()
         res = runner.invoke(app, ["finetune", "collect", "--seeds", "1240", "--out", str(tmp / "collect"),

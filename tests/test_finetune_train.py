@@ -5,7 +5,6 @@ tiny random Llama with SmolLM2's vocabulary (loading the real 135M one takes a m
 here), while prompts are rendered and tokenized by llama.cpp from the real GGUF.
 """
 
-# ruff: noqa: F401, F811  (pytest fixtures are imported from llm_fixtures by name)
 
 from __future__ import annotations
 
@@ -18,7 +17,7 @@ from pathlib import Path
 from typing import Any
 
 import pytest
-from llm_fixtures import SMOLLM2, isolated_home, needs_llama_cpp
+from llm_fixtures import SMOLLM2, needs_llama_cpp
 
 for _module in ("torch", "transformers", "peft", "datasets", "safetensors"):
     pytest.importorskip(_module)

@@ -4,21 +4,13 @@ Each test runs the real embedded model (SmolLM2-135M) once through llama-cpp-pyt
 in this process and once through a local llama.cpp server over HTTP.
 """
 
-# ruff: noqa: F401  (pytest fixtures are imported from llm_fixtures by name)
 
 from __future__ import annotations
 
 from typing import Any
 
 import pytest
-from llm_fixtures import (
-    DESIGN_MESSAGES,
-    DESIGN_SCHEMA,
-    llama_server,
-    llm_dirs,
-    local_backend,
-    server_backend,
-)
+from llm_fixtures import DESIGN_MESSAGES, DESIGN_SCHEMA
 
 from controlagent.llm.schema import validate
 

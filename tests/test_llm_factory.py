@@ -1,6 +1,5 @@
 """Config file loading, the backend factory and its plugin registry, import cost."""
 
-# ruff: noqa: F401, F811  (pytest fixtures are imported from llm_fixtures by name)
 
 from __future__ import annotations
 
@@ -9,7 +8,6 @@ import sys
 from pathlib import Path
 
 import pytest
-from llm_fixtures import isolated_home, llm_dirs, local_backend
 
 from controlagent.config import ConfigError, LLMConfig, cache_dir, config_dir, config_file, load_config
 from controlagent.llm import ChatBackend, ChatRequest, Completion, make_backend, register_backend

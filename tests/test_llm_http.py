@@ -4,7 +4,6 @@ Scripted replies come from a tiny ``http.server`` on 127.0.0.1; the secret-handl
 uses the session's real llama.cpp server.
 """
 
-# ruff: noqa: F401, F811  (pytest fixtures are imported from llm_fixtures by name)
 
 from __future__ import annotations
 
@@ -16,20 +15,8 @@ from pathlib import Path
 from typing import Any
 
 import pytest
-from llm_fixtures import (
-    DESIGN_MESSAGES,
-    DESIGN_SCHEMA,
-    KEY_ENV,
-    LlamaServer,
-    Scripted,
-    completion_body,
-    free_port,
-    llama_server,
-    llm_dirs,
-    scripted_server,
-    server_backend,
-    smollm2_file,
-)
+from llm_fixtures import (DESIGN_MESSAGES, DESIGN_SCHEMA, KEY_ENV, LlamaServer, Scripted, completion_body, free_port,
+                          scripted_server, smollm2_file)
 
 from controlagent.config import ConfigError
 from controlagent.llm.errors import BackendError

@@ -1,6 +1,5 @@
 """The in-process llama.cpp backend: prompts, templates, model cache, KV reuse, LoRA."""
 
-# ruff: noqa: F401, F811  (pytest fixtures are imported from llm_fixtures by name)
 
 from __future__ import annotations
 
@@ -8,16 +7,7 @@ from pathlib import Path
 from typing import Any
 
 import pytest
-from llm_fixtures import (
-    DESIGN_MESSAGES,
-    RAMBLING_MESSAGES,
-    SMOLLM2,
-    isolated_home,
-    llm_dirs,
-    local_backend,
-    needs_llama_cpp,
-    write_lora,
-)
+from llm_fixtures import DESIGN_MESSAGES, RAMBLING_MESSAGES, SMOLLM2, needs_llama_cpp, write_lora
 
 from controlagent.llm.errors import LLMError, SchemaError
 from controlagent.llm.llamacpp import LlamaCppBackend

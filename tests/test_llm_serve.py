@@ -1,6 +1,5 @@
 """``python -m controlagent.llm.serve``: registry names for --model and --lora_path, bad ones refused."""
 
-# ruff: noqa: F401, F811  (pytest fixtures are imported from llm_fixtures by name)
 
 from __future__ import annotations
 
@@ -13,8 +12,7 @@ import urllib.request
 from pathlib import Path
 
 import pytest
-from llm_fixtures import (DESIGN_MESSAGES, SMOLLM2, free_port, isolated_home, needs_llama_cpp, smollm2_file,
-                          stop, write_lora)
+from llm_fixtures import DESIGN_MESSAGES, SMOLLM2, free_port, needs_llama_cpp, smollm2_file, stop, write_lora
 
 from controlagent.models import ModelError, add_model, resolve_model
 

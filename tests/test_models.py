@@ -1,6 +1,5 @@
 """The model registry and the `controlagent models` commands."""
 
-# ruff: noqa: F401, F811  (pytest fixtures are imported from llm_fixtures by name)
 
 from __future__ import annotations
 
@@ -10,7 +9,7 @@ from pathlib import Path
 
 import pytest
 import tomllib
-from llm_fixtures import GEMMA, SMOLLM2, isolated_home, needs_gemma, needs_llama_cpp, smollm2_file, write_gguf
+from llm_fixtures import GEMMA, SMOLLM2, needs_gemma, needs_llama_cpp, smollm2_file, write_gguf
 from typer.testing import CliRunner
 
 from controlagent import file_checks, models

@@ -27,7 +27,7 @@ from typing import Any
 import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
-from llm_fixtures import DESIGN_SCHEMA, KEY_ENV, completion_body, isolated_home, write_gguf  # noqa: F401
+from llm_fixtures import DESIGN_SCHEMA, KEY_ENV, completion_body, write_gguf
 from typer.testing import CliRunner
 
 from controlagent import limits
@@ -214,7 +214,7 @@ class Misbehaving:
 
 
 @pytest.fixture
-def http_env(isolated_home: Path, monkeypatch: pytest.MonkeyPatch) -> Path:  # noqa: F811
+def http_env(isolated_home: Path, monkeypatch: pytest.MonkeyPatch) -> Path:
     """The API key in the environment and a config with a short deadline and no retries."""
     config = isolated_home / "config.toml"
     config.write_text("[llm]\ntimeout_s = 1.5\nretries = 0\n")
@@ -364,7 +364,7 @@ def test_run_directory_never_writes_through_a_symlink(tmp_path: Path) -> None:
 
 # ----------------------------------------------------------------------------- 5. model integrity
 
-def test_tampered_model_with_restored_size_and_mtime_is_refused(isolated_home: Path) -> None:  # noqa: F811
+def test_tampered_model_with_restored_size_and_mtime_is_refused(isolated_home: Path) -> None:
     from controlagent import file_checks, models
 
     file = write_gguf(isolated_home / "mine.gguf")
@@ -386,7 +386,7 @@ def test_tampered_model_with_restored_size_and_mtime_is_refused(isolated_home: P
     assert models.status(models.load_registry().get("mine")) == "present"
 
 
-def test_model_given_by_path_is_hashed(isolated_home: Path) -> None:  # noqa: F811
+def test_model_given_by_path_is_hashed(isolated_home: Path) -> None:
     from controlagent import models
 
     file = isolated_home / "loose.gguf"
@@ -437,7 +437,7 @@ def chunk_entry(file: str, size: int = 5) -> str:
 @pytest.mark.parametrize("command", [["models", "verify", "evil"], ["models", "path", "evil"], ["models", "list"],
                                      ["design", "1/(s+1)", "--pm", "45", "--ts", "0.1:10", "--model", "evil"]])
 def test_registry_file_outside_the_cache_is_refused_and_nothing_is_deleted(
-        isolated_home: Path, file: str, command: list[str]) -> None:  # noqa: F811
+        isolated_home: Path, file: str, command: list[str]) -> None:
     victim = isolated_home / "victim.txt"
     victim.write_text("precious\n")
     (isolated_home / "cache" / "models").mkdir(parents=True, exist_ok=True)
@@ -449,7 +449,7 @@ def test_registry_file_outside_the_cache_is_refused_and_nothing_is_deleted(
     assert victim.read_text() == "precious\n"
 
 
-def test_cache_entry_that_is_a_symlink_out_of_the_cache_is_never_deleted(isolated_home: Path) -> None:  # noqa: F811
+def test_cache_entry_that_is_a_symlink_out_of_the_cache_is_never_deleted(isolated_home: Path) -> None:
     victim = isolated_home / "victim.txt"
     victim.write_text("precious\n")
     cache = isolated_home / "cache" / "models"
@@ -528,7 +528,7 @@ def test_gguf_header_reader_refuses_any_corrupt_header_cleanly(tail: bytes) -> N
         assert kind in ("model", "adapter") and (architecture is None or isinstance(architecture, str))
 
 
-def test_full_model_as_adapter_is_an_error_line_not_a_crash(isolated_home: Path) -> None:  # noqa: F811
+def test_full_model_as_adapter_is_an_error_line_not_a_crash(isolated_home: Path) -> None:
     full = smollm2_or_skip()
     command = [sys.executable, "-m", "controlagent.cli", "design", "1/(s+1)", "--pm", "45", "--ts", "0.1:10",
                "--adapter", str(full), "--max-iter", "1", "--out", str(isolated_home / "d")]
@@ -541,7 +541,7 @@ def test_full_model_as_adapter_is_an_error_line_not_a_crash(isolated_home: Path)
         app, ["models", "add", "lora", str(full), "--adapter-for", "smollm2-135m-instruct"])))
 
 
-def test_adapter_for_another_architecture_is_refused_before_loading(isolated_home: Path) -> None:  # noqa: F811
+def test_adapter_for_another_architecture_is_refused_before_loading(isolated_home: Path) -> None:
     smollm2_or_skip()
     other = write_gguf(isolated_home / "gemma-lora.gguf", kind="adapter", architecture="gemma3")
     text = clean(runner.invoke(app, ["models", "add", "g-lora", str(other), "--adapter-for", "smollm2-135m-instruct"]))
@@ -555,7 +555,7 @@ def test_adapter_for_another_architecture_is_refused_before_loading(isolated_hom
 
 
 @pytest.mark.parametrize("scale", ["1e6", "inf", "nan", "-1", "-inf", "true", '"1"'])
-def test_adapter_scale_is_bounded_in_the_config(isolated_home: Path, scale: str,  # noqa: F811
+def test_adapter_scale_is_bounded_in_the_config(isolated_home: Path, scale: str,
                                                 monkeypatch: pytest.MonkeyPatch) -> None:
     config = isolated_home / "config.toml"
     config.write_text(f"[llm]\nadapter_scale = {scale}\n")
@@ -703,7 +703,7 @@ def test_reports_never_print_nan_or_inf(expert_run: Path, tmp_path: Path) -> Non
     (b"[llm]\ntimeout_s = inf\n", "timeout_s"),
     (b"[llm]\ntimeout_s = 1e300\n", "timeout_s"),
 ])
-def test_bad_config_files_are_one_error_line(isolated_home: Path, content: bytes, message: str,  # noqa: F811
+def test_bad_config_files_are_one_error_line(isolated_home: Path, content: bytes, message: str,
                                              monkeypatch: pytest.MonkeyPatch) -> None:
     config = isolated_home / "config.toml"
     config.write_bytes(content)
@@ -714,7 +714,7 @@ def test_bad_config_files_are_one_error_line(isolated_home: Path, content: bytes
 @pytest.mark.parametrize("field, value", [("size", '"1"'), ("size", "true"), ("stop", '"x"'), ("stop", "[1]"),
                                           ("kind", "1"), ("context_length", '"big"'), ("file", "3"),
                                           ("source", "[1]"), ("base", "{a = 1}"), ("parts", '"p"')])
-def test_wrong_typed_registry_fields_are_one_error_line(isolated_home: Path, field: str,  # noqa: F811
+def test_wrong_typed_registry_fields_are_one_error_line(isolated_home: Path, field: str,
                                                         value: str) -> None:
     base = {"kind": '"model"', "file": '"x.gguf"', "source": '"path:/x.gguf"', "sha256": f'"{"0" * 64}"', "size": "1"}
     base[field] = value
@@ -724,7 +724,7 @@ def test_wrong_typed_registry_fields_are_one_error_line(isolated_home: Path, fie
     assert field in one_error_line(clean(runner.invoke(app, ["models", "list"])))
 
 
-def test_bad_jinja_chat_template_is_one_error_line(isolated_home: Path) -> None:  # noqa: F811
+def test_bad_jinja_chat_template_is_one_error_line(isolated_home: Path) -> None:
     full = smollm2_or_skip()
     template = isolated_home / "bad.jinja"
     template.write_text("{% for m in messages %}{{ m.content }")
