@@ -24,7 +24,7 @@ from pathlib import Path
 from typing import Any
 
 from controlagent.agents.loop import LoopOptions
-from controlagent.agents.proposers import ProposerKind, check_kind_protocol, make_proposer, proposer_kind
+from controlagent.agents.proposers import ProposerKind, check_kind_protocol, proposer_kind, protocol_proposer
 from controlagent.agents.router import Route
 from controlagent.outcome import Design, design_outcome
 from controlagent.config import ConfigError, load_config
@@ -141,13 +141,10 @@ class Agent:
         self.protocol = protocol
         self.route = route_mode(self.kind, route, trust_router)
         self.trust_router = trust_router
-        if "adapter" in self.kind.options:
-            from controlagent.llm.factory import protocol_adapter
-
-            adapter = protocol_adapter(self.kind.name, model, adapter, protocol)
         start = time.perf_counter()
-        self._proposer: Any = make_proposer(self.kind.name, on_load=progress, model=model, adapter=adapter,
-                                            base_url=base_url, api_key_env=api_key_env, n_threads=n_threads)
+        self._proposer: Any = protocol_proposer(self.kind.name, protocol, on_load=progress, model=model,
+                                                adapter=adapter, base_url=base_url, api_key_env=api_key_env,
+                                                n_threads=n_threads)
         self.load_seconds = time.perf_counter() - start
         self._unreported_load = self.load_seconds  # the next design reports it
         self._closed = False

@@ -29,7 +29,7 @@ from typing import Any
 from controlagent.agents import templates
 from controlagent.agents.loop import (Answer, DesignContext, DesignResult, LoopOptions, realise, run_design,
                                       trace_iteration)
-from controlagent.agents.proposers import PROPOSERS, make_proposer, proposer_kind
+from controlagent.agents.proposers import PROPOSERS, proposer_kind, protocol_proposer
 from controlagent.agents.specs import AGENTS
 from controlagent.analysis import evaluate
 from controlagent.errors import ControlAgentError
@@ -347,14 +347,10 @@ class Solver:
         if self.method.kind != "pidtune":
             kind = proposer_kind(self.method.proposer or config.backend)
             threads = config.n_threads if "n_threads" in kind.options else None  # the runner's per-worker share
-            adapter = config.adapter
-            if "adapter" in kind.options:
-                from controlagent.llm.factory import protocol_adapter
-
-                adapter = protocol_adapter(kind.name, config.model, config.adapter, config.run_protocol)
-            self.proposer = make_proposer(kind.name, seed=config.seed, model=config.model, adapter=adapter,
-                                          base_url=config.base_url, api_key_env=config.api_key_env,
-                                          n_threads=threads, perturb=config.perturb)
+            self.proposer = protocol_proposer(kind.name, config.run_protocol, seed=config.seed, model=config.model,
+                                              adapter=config.adapter, base_url=config.base_url,
+                                              api_key_env=config.api_key_env, n_threads=threads,
+                                              perturb=config.perturb)
 
     def options(self, trial: int) -> LoopOptions:
         """The method's loop switches with this run's budget and sampling settings."""

@@ -2,7 +2,8 @@
 
 Every kind of proposer is a :class:`ProposerKind` in :data:`PROPOSERS`, built by one
 factory, :func:`make_proposer`; the CLI, the library API and the benchmark all go
-through it, so no caller knows a proposer by name. A kind lists the options it uses and
+through it (by :func:`protocol_proposer`, which adds the protocol's checks and adapter),
+so no caller knows a proposer by name. A kind lists the options it uses and
 refuses the others, so a flag is never silently ignored. Chat backends registered with
 :func:`controlagent.llm.factory.register_backend` (or by entry point) but not listed
 here are built as chat proposers that take every option.
@@ -23,7 +24,7 @@ from typing import Any
 from controlagent.agents.loop import Answer, DesignContext, LoopOptions
 from controlagent.agents.specs import OMEGA_L
 from controlagent.config import ConfigError, load_config
-from controlagent.protocols import NAMES, PAPER
+from controlagent.protocols import NAMES, PAPER, check_protocol
 
 
 class ChatProposer:
@@ -241,3 +242,23 @@ def make_proposer(backend: str | None = None, *, seed: int = 0, on_load: Callabl
     if kind.local and on_load is not None:
         on_load("loading model ...")
     return kind.build(kind.name, seed, **given)
+
+
+def protocol_proposer(backend: str | None, protocol: str, *, seed: int = 0,
+                      on_load: Callable[[str], None] | None = None, **options: Any) -> Any:
+    """The proposer ``backend`` names, set up for ``protocol``: the one way from a design's settings to a proposer.
+
+    The protocol must be one the backend runs in; on a backend that loads adapters, an
+    adapter not given is the protocol's (:func:`controlagent.llm.factory.protocol_adapter`).
+    The rest is :func:`make_proposer`'s. The library API and the benchmark both build here.
+
+    >>> protocol_proposer("stepwise", "paper").model
+    'stepwise'
+    """
+    kind = proposer_kind(backend)
+    check_kind_protocol(kind, check_protocol(protocol))
+    if "adapter" in kind.options:
+        from controlagent.llm.factory import protocol_adapter
+
+        options["adapter"] = protocol_adapter(kind.name, options.get("model"), options.get("adapter"), protocol)
+    return make_proposer(kind.name, seed=seed, on_load=on_load, **options)
