@@ -12,7 +12,7 @@ from typing import List, Optional
 import typer
 
 from controlagent.cli_errors import cli_command, fail, input_error
-from controlagent.protocols import DEFAULT, PAPER, get as get_protocol
+from controlagent.protocols import DEFAULT, PAPER
 
 finetune_app = typer.Typer(help="Fine-tune small local models with LoRA on the expert's design traces.",
                            no_args_is_help=True)
@@ -206,42 +206,13 @@ def eval_command(
     """
     import sys
 
-    from controleval.methods import RunConfig
-    from controleval.compare import compare
-    from controleval.runner import load_task_set, run
-
-    from controleval.methods import get_method
-
+    from controlagent.finetune.evaluation import eval_plan, run_plan
     from controleval.cli import parse_types
 
     selected = parse_types(types)
-    if reference is None:
-        reference = ",".join(get_protocol(protocol).reference_methods)
-    if adapter is None:
-        from controlagent.models import load_registry
-
-        registry = load_registry()
-        adapter = registry.shipped_adapter(protocol)
-        if adapter is None:
-            fail(f"the registry has no shipped {protocol}-protocol adapter; name one with --adapter")
-            return
-    plan: list[tuple[str, RunConfig]] = []
-    loop = dict(max_iter=max_iter, compact=True, protocol=protocol)
-    if not skip_base:
-        plan.append(("base", RunConfig("controlagent", "llamacpp", model, "none", **loop)))
-    plan.append(("adapter", RunConfig("controlagent", "llamacpp", model, adapter, **loop)))
-    for m in (x.strip() for x in reference.split(",")):
-        if m:
-            plan.append((m, RunConfig(m, protocol=protocol if protocol in get_method(m).protocols else None)))
-    task_set = load_task_set(tasks)
-    for name, config in plan:
-        config.check()
-        if not quiet:
-            typer.echo(f"== {name}", err=True)
-        run(task_set, config, out / name, types=selected, limit=limit, workers=workers, command=sys.argv,
-            progress=None if quiet else sys.stderr)
-    text = compare([out / name for name, _ in plan], paper=("ControlAgent",))
-    (out / "compare.md").write_text(text, encoding="utf-8")
+    adapter, plan = eval_plan(protocol, adapter, model, reference=reference, skip_base=skip_base, max_iter=max_iter)
+    text = run_plan(plan, tasks, out, types=selected, limit=limit, workers=workers, command=sys.argv,
+                    progress=None if quiet else sys.stderr)
     typer.echo(text)
     if record:
         from controlagent.finetune.export import record_scores
