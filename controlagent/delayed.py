@@ -202,6 +202,7 @@ def settled(t: np.ndarray, y: np.ndarray, final: float, band: float) -> bool:
 
 
 def cross_time(t: np.ndarray, y: np.ndarray, i: int, level: float) -> float:
+    """The time sample ``i`` of ``y`` crosses ``level``, by linear interpolation from sample ``i - 1``."""
     if i == 0:
         return float(t[0])
     t0, t1, y0, y1 = t[i - 1], t[i], y[i - 1], y[i]

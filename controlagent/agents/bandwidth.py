@@ -29,6 +29,7 @@ class Point:
 
 
 def read_point(f: Facts, a: Any) -> Point | None:
+    """A measured design as the bandwidth search reads it (None for an answer that was not measured)."""
     perf = getattr(a, "performance", None)
     par = list(getattr(a, "parameter", []) or [])
     if perf is None or not par:
@@ -196,11 +197,14 @@ def avoid_zones(f: Facts, w: float, pts: list[Point]) -> float:
 
 
 def clamp(w: float, rng: Range) -> float:
+    """``w`` inside the feasible band of crossovers and below the knob bound."""
     return min(max(w, rng.lo), rng.hi, OMEGA_MAX)
 
 
 @dataclass(frozen=True)
 class Option:
+    """One rule's design for this iteration: its crossover before and after the bounds, and the shape there."""
+
     w0: float  # the rule's crossover before clamping
     w: float
     shape: Shape

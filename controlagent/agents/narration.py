@@ -16,6 +16,7 @@ MAX_DESIGN_CHARS = 400
 
 
 def sig3(x: float) -> str:
+    """A number in three significant digits, as every design text writes it."""
     return f"{x:.3g}"
 
 
@@ -50,6 +51,7 @@ def observe(f: Facts, a: Any) -> str:
 
 
 def shape_text(f: Facts, shape: Shape, w: float) -> str:
+    """Why these shape knobs at crossover ``w``: the plant's phase there and the margin aimed at."""
     if shape.how == CANCEL:
         b = pole_of_first_order(f.plant)
         core = f"beta_b = {sig3(shape.beta_b)} puts the PI zero on the pole at -{sig3(b)}, leaving L ~ omega_L/s"
@@ -65,6 +67,7 @@ def shape_text(f: Facts, shape: Shape, w: float) -> str:
 
 
 def clip_text(text: str) -> str:
+    """``text`` cut at a word to at most :data:`MAX_DESIGN_CHARS` characters."""
     if len(text) <= MAX_DESIGN_CHARS:
         return text
     cut = text[:MAX_DESIGN_CHARS - 1]
@@ -72,6 +75,7 @@ def clip_text(text: str) -> str:
 
 
 def reach_text(f: Facts, rng: Range, shape: Shape) -> str:
+    """A sentence saying the margin is out of reach of this structure ('' when it is not)."""
     if rng.reachable:
         return ""
     return (f" No crossover gives {f.req.phase_margin_min:.3g} deg with this structure, so I take the one "
@@ -79,6 +83,7 @@ def reach_text(f: Facts, rng: Range, shape: Shape) -> str:
 
 
 def first_text(f: Facts, o: Option, rng: Range) -> str:
+    """The design text of a first design: the settling-time aim, the rule that gave omega_L, the shape."""
     w, w0, shape = o.w, o.w0, o.shape
     why = f"Aiming at Ts {sig3(f.ts_goal)} s in [{sig3(f.ts_lo)}, {sig3(f.ts_hi)}] s with {o.rule} gives omega_L = {sig3(w)} rad/s"
     if f.plant.delay:

@@ -47,6 +47,7 @@ class Facts:
 
 
 def plant_facts(agent: int, plant: Plant, req: Requirements) -> Facts:
+    """What the engineer notes before touching a knob: the window, unstable poles, resonances, a frequency scale."""
     lo, hi = req.settling_time_min, req.settling_time_max
     poles = plant.poles
     rhp = [abs(p) for p in poles if p.real >= 0]
@@ -152,6 +153,7 @@ class Shape:
 
 
 def pole_of_first_order(plant: Plant) -> float:
+    """The pole magnitude ``b`` of a first-order plant ``k/(s + b)``, where the cancelling PI zero goes."""
     return float(plant.den[1] / plant.den[0])
 
 
@@ -315,6 +317,7 @@ def _round(x: float) -> float:
 
 
 def shape_knobs(shape: Shape, w: float) -> list[float]:
+    """The knobs of ``shape`` at crossover ``w``, clipped to their bounds and rounded to 4 significant digits."""
     out = [_round(w), _round(min(max(shape.beta_b, 0.0), BETA_B_MAX))]
     if shape.beta_l is not None:
         out.append(_round(min(max(shape.beta_l, 1.0), BETA_L_MAX)))
