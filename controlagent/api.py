@@ -76,6 +76,13 @@ class Evaluation:
 
         return step_data(self.plant, self.controller, self.metrics, self.requirements, pade_order, t)
 
+    def save_plots(self, folder: str | Path) -> dict[str, str]:
+        """Write ``bode.png`` and ``step.png`` into ``folder`` (``controlagent evaluate --plot``); their paths by name."""
+        from controlagent.plots import design_plots
+
+        return {name: str(p) for name, p in design_plots(self.plant, self.controller, self.metrics, Path(folder),
+                                                         self.requirements).items()}
+
     def to_dict(self) -> dict[str, Any]:
         """JSON-friendly form (the shape of ``controlagent evaluate --json``, without plots)."""
         return {"success": self.success, "agent": self.plant.agent, "plant": self.plant.to_dict(),

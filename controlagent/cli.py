@@ -101,11 +101,7 @@ def evaluate(
         k = loop_shaping(g, omega_l, beta_b, beta_l)
     result = run_eval(g, k, req, pade_order=pade_order)
     perf = result.metrics
-    plots = {}
-    if plot is not None:
-        from controlagent.plots import design_plots
-
-        plots = {name: str(p) for name, p in design_plots(g, k, perf, plot, req).items()}
+    plots = result.save_plots(plot) if plot is not None else {}
     if as_json:
         typer.echo(json.dumps({**result.to_dict(), "plots": plots}, indent=2))
     else:
