@@ -44,6 +44,7 @@ from importlib import metadata, resources
 from pathlib import Path
 from typing import Any, Callable, Iterable, Iterator, Mapping, Sequence, TextIO
 
+from controlagent.agents.proposers import PROPOSERS
 from controlagent.errors import ControlAgentError
 from controlagent.limits import MAX_JOBS, MAX_TRIALS, MAX_WORKERS
 from controlagent.llm.runtime import physical_cores
@@ -229,8 +230,6 @@ def describe_backend(config: RunConfig) -> dict[str, Any]:
     """
     method = config.check()
     if method.proposer is not None:
-        from controlagent.agents.proposers import PROPOSERS
-
         kind = PROPOSERS[method.proposer]
         return {"backend": kind.name, "model": kind.model, "adapter": None, "base_url": None, "files": {}}
     if not method.llm:
@@ -545,7 +544,8 @@ def _execute(todo: list[tuple[Task, int]], config: RunConfig, run_dir: Path, wor
         finally:
             solver.close()
         return
-    if backend == "openai":
+    kind = PROPOSERS.get(backend)
+    if kind is not None and kind.threads:
         solvers: list[Solver] = []
         guard = threading.Lock()
 

@@ -143,6 +143,9 @@ class ProposerKind:
         ``build(name, seed, **options) -> proposer``.
     protocols : tuple of str
         The protocols it runs in (:func:`check_kind_protocol` refuses the others).
+    threads : bool
+        Parallel workers may share one process as threads (an HTTP client waits on the
+        network); otherwise each worker is a process of its own.
     """
 
     name: str
@@ -151,6 +154,7 @@ class ProposerKind:
     model: str | None
     build: Callable[..., Any]
     protocols: tuple[str, ...] = NAMES
+    threads: bool = False
 
     @property
     def llm(self) -> bool:
@@ -172,7 +176,7 @@ _ALL = frozenset({"model", "adapter", "base_url", "api_key_env", "n_threads"})
 
 PROPOSERS: dict[str, ProposerKind] = {k.name: k for k in (
     ProposerKind("llamacpp", frozenset({"model", "adapter", "n_threads"}), True, None, _build_chat),
-    ProposerKind("openai", frozenset({"model", "base_url", "api_key_env"}), False, None, _build_chat),
+    ProposerKind("openai", frozenset({"model", "base_url", "api_key_env"}), False, None, _build_chat, threads=True),
     *(ProposerKind(name, frozenset({"perturb"}), False, RuleProposer(name).model, _build_rule, RULE_PROTOCOLS[name])
       for name in RULES),
 )}
