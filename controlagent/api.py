@@ -15,89 +15,14 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from controlagent.agents.loop import DesignResult, check_protocol
-from controlagent.agents.router import Route
 from controlagent.analysis import Performance
-from controlagent.arguments import design_arguments, requirement_arguments
-from controlagent.errors import ControlAgentError, RequirementsError
+from controlagent.arguments import design_arguments
+from controlagent.errors import ControlAgentError
 from controlagent.loopshape import Controller, as_controller
+from controlagent.outcome import Design
 from controlagent.plant import Plant, as_plant
-from controlagent.requirements import Assessment, Requirements, Verdict, assess, parse_ts_window
-
-
-
-def requirements(pm: float, ts: tuple[float, float] | str, sse: float | None = None, gm: float | None = None,
-                 overshoot: float | None = None) -> Requirements:
-    """:class:`Requirements` from the short names; ``ts`` is ``(min, max)`` or ``"min:max"`` in seconds.
-
-    >>> requirements(60, "0.5:3").describe()
-    'closed-loop stable, phase margin >= 60 deg, settling time (2%) between 0.5 s and 3 s'
-    """
-    pm, ts, sse, gm, overshoot = requirement_arguments(pm, ts, sse, gm, overshoot)
-    lo, hi = _ts_window(ts)
-    return Requirements(pm, lo, hi, sse, gm, overshoot)
-
-
-#: The short names of :func:`requirements` and the :class:`Requirements` fields they stand for.
-SHORT_NAMES: dict[str, str] = {"pm": "phase_margin_min", "sse": "steadystate_error_max", "gm": "gain_margin_min",
-                               "overshoot": "overshoot_max"}
-_FIELDS = ("phase_margin_min", "settling_time_min", "settling_time_max", "steadystate_error_max", "gain_margin_min",
-           "overshoot_max")
-
-
-def requirements_from(value: Requirements | Mapping[str, Any] | None = None, **short: Any) -> Requirements | None:
-    """:class:`Requirements` from a Requirements, a mapping, or keywords; None when none is given.
-
-    A mapping may use the short names (``pm``, ``ts``, ``sse``, ``gm``, ``overshoot``) or
-    the field names (``phase_margin_min``, ...); an unknown or missing name is a
-    :class:`~controlagent.errors.RequirementsError` that lists the known ones.
-
-    >>> requirements_from({"pm": 60, "ts": (1, 3)}).settling_time_max
-    3
-    >>> requirements_from(pm=45, ts="0.5:2").phase_margin_min
-    45
-    """
-    short = {k: v for k, v in short.items() if v is not None}
-    if value is not None and short:
-        raise RequirementsError(f"give the requirements either as one value or as {', '.join(short)}=..., not both")
-    if value is None and not short:
-        return None
-    if isinstance(value, Requirements):
-        return value
-    if value is not None and not isinstance(value, Mapping):
-        raise RequirementsError("requirements must be a Requirements, a mapping such as {'pm': 60, 'ts': (1, 3)}, "
-                                f"or the keywords pm=, ts=; got {type(value).__name__!r}")
-    given = dict(value if value is not None else short)
-    known = set(SHORT_NAMES) | {"ts"} | set(_FIELDS)
-    unknown = sorted(str(k) for k in given if k not in known)
-    if unknown:
-        raise RequirementsError(f"unknown requirement name(s) {', '.join(map(repr, unknown))}; use pm, ts, sse, gm, "
-                                "overshoot (or the Requirements field names)")
-    fields = {SHORT_NAMES.get(k, k): v for k, v in given.items() if k != "ts" and v is not None}
-    if "ts" in given and given["ts"] is not None:
-        if "settling_time_min" in given or "settling_time_max" in given:
-            raise RequirementsError("give the settling-time window as ts or as settling_time_min/max, not both")
-        fields["settling_time_min"], fields["settling_time_max"] = _ts_window(given["ts"])
-    missing = [name for name, f in (("pm", "phase_margin_min"), ("ts", "settling_time_min"),
-                                    ("ts", "settling_time_max")) if f not in fields]
-    if missing:
-        raise RequirementsError(f"requirements need {' and '.join(dict.fromkeys(missing))} "
-                                "(e.g. pm=60, ts=(1, 3))")
-    return Requirements(**fields)
-
-
-def _ts_window(ts: Any) -> tuple[float, float]:
-    if isinstance(ts, str):
-        return parse_ts_window(ts)
-    try:
-        lo, hi = ts
-    except (TypeError, ValueError):
-        raise RequirementsError(f"ts must be (min, max) or 'min:max' in seconds, got {ts!r}") from None
-    return lo, hi
-
-
-def _requirements(value: Requirements | Mapping[str, Any] | None) -> Requirements | None:
-    return requirements_from(value)
+from controlagent.protocols import check_protocol
+from controlagent.requirements import Assessment, Requirements, Verdict, assess, requirements, requirements_from
 
 
 @dataclass(frozen=True)
@@ -150,6 +75,13 @@ class Evaluation:
         from controlagent.plots import step_data
 
         return step_data(self.plant, self.controller, self.metrics, self.requirements, pade_order, t)
+
+    def save_plots(self, folder: str | Path) -> dict[str, str]:
+        """Write ``bode.png`` and ``step.png`` into ``folder`` (``controlagent evaluate --plot``); their paths by name."""
+        from controlagent.plots import design_plots
+
+        return {name: str(p) for name, p in design_plots(self.plant, self.controller, self.metrics, Path(folder),
+                                                         self.requirements).items()}
 
     def to_dict(self) -> dict[str, Any]:
         """JSON-friendly form (the shape of ``controlagent evaluate --json``, without plots)."""
@@ -210,143 +142,6 @@ def evaluate(plant: Any, controller: Any, requirements: Requirements | Mapping[s
         return Evaluation(None, g, k, perf)
     result = assess(perf, req)
     return Evaluation(result.success, g, k, perf, req, dict(result.verdicts))
-
-
-@dataclass(frozen=True, repr=False)
-class Design:
-    """The outcome of :func:`design`: the successful controller, or the best failed one and why.
-
-    In a notebook it shows as a table (``_repr_html_``/``_repr_markdown_``): the outcome,
-    K(s) and its knobs, the verdict of every requirement and one row per iteration.
-
-    Attributes
-    ----------
-    success : bool
-    agent : int
-        The task-specific agent (1-6) that designed it.
-    iterations : int
-    controller : Controller or None
-        ``controller.to_control()`` gives a python-control transfer function.
-    metrics : Performance or None
-        The measured closed loop of ``controller``.
-    verdicts : dict of str to Verdict
-    reason : str
-    tokens : dict
-        ``{"prompt": n, "completion": m}`` over the whole loop.
-    seconds : float
-        Wall seconds of the design loop (routing and model load not included).
-    trace : Path or None
-        ``trace.jsonl`` in ``out`` (None without ``out``).
-    plant, requirements : Plant, Requirements
-        What was designed for.
-    load_seconds : float
-        Model load (and file checks) this call paid for: 0 when the model was loaded already.
-    route_seconds : float
-        Routing: an LLM call with ``route="llm"``, else a computation (about 0).
-    routing : str
-        ``"computed"`` or ``"llm"``.
-    """
-
-    success: bool
-    agent: int
-    iterations: int
-    controller: Controller | None
-    metrics: Performance | None
-    verdicts: dict[str, Verdict]
-    reason: str
-    tokens: dict[str, int]
-    seconds: float
-    trace: Path | None
-    report: Path | None = None
-    plots: dict[str, str] = field(default_factory=dict)
-    backend: str = ""
-    model: str = ""
-    adapter: str | None = None
-    protocol: str = "assisted"
-    plant: Plant | None = None
-    requirements: Requirements | None = None
-    route: Route | None = None
-    result: DesignResult | None = None
-    load_seconds: float = 0.0
-    route_seconds: float = 0.0
-    routing: str = "computed"
-
-    def __repr__(self) -> str:
-        from controlagent.display import design_repr
-
-        return design_repr(self)
-
-    def _repr_html_(self) -> str:
-        from controlagent.display import design_html
-
-        return design_html(self)
-
-    def _repr_markdown_(self) -> str:
-        from controlagent.display import design_markdown
-
-        return design_markdown(self)
-
-    def plot(self, which: str | None = None, *, pade_order: int = 5) -> Any:
-        """The Bode and step pictures of the designed loop, as matplotlib Figures.
-
-        The Bode plot marks the crossover, the measured and the *required* phase margin
-        and says PASS or FAIL; the step plot shows the ±2% band and the required
-        settling window; an unstable loop is drawn diverging, with a note.
-
-        Parameters
-        ----------
-        which : {"bode", "step"}, optional
-            One picture; None gives both.
-        pade_order : int
-            Padé order of a delay in the time domain.
-
-        Returns
-        -------
-        DesignFigures or matplotlib.figure.Figure
-            ``DesignFigures(bode, step)`` (a named tuple of Figures, shown side by side in a
-            notebook), or the one Figure asked for.
-
-        Examples
-        --------
-        >>> import controlagent as ca
-        >>> d = ca.design("5/(s+2)", pm=60, ts=(0.5, 3), backend="expert")
-        >>> figs = d.plot()
-        >>> type(figs.bode).__mro__[1].__name__, len(figs.step.axes)
-        ('Figure', 1)
-        """
-        from controlagent.plots import figures_for
-
-        return figures_for(self, which, pade_order)
-
-    def step_response(self, t: Any = None, *, pade_order: int = 5) -> tuple[Any, Any]:
-        """Closed-loop unit step response of the design as arrays ``(t, y)``.
-
-        Without ``t`` the horizon covers the settling time and the required window (an
-        unstable loop: until it has clearly diverged).
-
-        >>> import controlagent as ca
-        >>> t, y = ca.design("5/(s+2)", pm=60, ts=(0.5, 3), backend="expert").step_response()
-        >>> t.shape == y.shape, round(float(y[-1]), 3)
-        (True, 1.0)
-        """
-        from controlagent.errors import ControlAgentError
-        from controlagent.plots import step_data
-
-        if self.controller is None or self.metrics is None or self.plant is None:
-            raise ControlAgentError("no controller was produced, so there is no step response")
-        return step_data(self.plant, self.controller, self.metrics, self.requirements, pade_order, t)
-
-    def to_dict(self) -> dict[str, Any]:
-        """JSON-friendly form (the one ``controlagent design --json`` prints), with plant and requirements."""
-        base = self.result.to_dict() if self.result is not None else {}
-        return {**base, "protocol": self.protocol, "backend": self.backend, "model": self.model,
-                "adapter": self.adapter,
-                "plant": self.plant.to_dict() if self.plant is not None else None,
-                "requirements": self.requirements.to_dict() if self.requirements is not None else None,
-                "route": self.route.to_dict() if self.route else None, "routing": self.routing,
-                "load_seconds": self.load_seconds, "route_seconds": self.route_seconds,
-                "trace": str(self.trace) if self.trace else None,
-                "report": str(self.report) if self.report else None, "plots": self.plots}
 
 
 def design(
@@ -475,38 +270,3 @@ def design(
                         route=route, trust_router=trust_router)
 
 
-def design_outcome(g: Plant, req: Requirements, rt: Route, result: DesignResult, proposer: Any, protocol: str,
-                   out_dir: Path | None, trace_path: Path | None, load_seconds: float, route_seconds: float,
-                   routing: str) -> Design:
-    """The :class:`Design` of a finished loop, writing ``report.md`` and the plots into ``out_dir``."""
-    best = result.best
-    controller = best.controller if best is not None else None
-    perf = best.performance if best is not None else None
-    verdicts = dict(best.assessment.verdicts) if best is not None and best.assessment is not None else {}
-    report, plots = (None, {}) if out_dir is None else _write_outputs(out_dir, g, req, rt, result, proposer)
-    return Design(result.success, result.agent, result.iterations, controller, perf, verdicts, result.reason,
-                  {"prompt": result.prompt_tokens, "completion": result.completion_tokens}, result.seconds,
-                  trace_path, report, plots, proposer.backend, proposer.model, proposer.adapter, protocol, g, req, rt,
-                  result, load_seconds, route_seconds, routing)
-
-
-def _write_outputs(out: Path, plant: Plant, req: Requirements, rt: Route, result: DesignResult,
-                   proposer: Any) -> tuple[Path, dict[str, str]]:
-    """``report.md`` and, when there is a controller, ``bode.png`` and ``step.png``."""
-    from controlagent.report import design_report, metrics_table
-
-    best = result.best
-    plots: dict[str, str] = {}
-    table = ""
-    if best is not None and best.controller is not None and best.performance is not None:
-        from controlagent.plots import design_plots
-
-        table = metrics_table(best.performance, best.assessment.verdicts if best.assessment else {})
-        plots = {name: str(p) for name, p in design_plots(plant, best.controller, best.performance, out,
-                                                          req).items()}
-    from controlagent.outputs import write_text
-
-    report = out / "report.md"
-    write_text(report, design_report(plant, req, rt, result, proposer.backend, proposer.model, proposer.adapter,
-                                     table, plots))
-    return report, plots

@@ -23,13 +23,15 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
-from controlagent.agents.loop import LoopOptions, check_protocol
-from controlagent.agents.proposers import ProposerKind, check_kind_protocol, make_proposer, proposer_kind
+from controlagent.agents.loop import LoopOptions
+from controlagent.agents.proposers import ProposerKind, check_kind_protocol, proposer_kind, protocol_proposer
 from controlagent.agents.router import Route
-from controlagent.api import Design, requirements
+from controlagent.outcome import Design, design_outcome
 from controlagent.config import ConfigError, load_config
 from controlagent.errors import ControlAgentError
 from controlagent.plant import as_plant
+from controlagent.protocols import DEFAULT, check_protocol
+from controlagent.requirements import requirements
 
 #: The routing choices: ``"computed"`` (from the plant) or ``"llm"`` (ask the model, cross-check).
 ROUTES: tuple[str, ...] = ("computed", "llm")
@@ -69,7 +71,7 @@ def default_protocol(kind: ProposerKind) -> str:
     >>> default_protocol(PROPOSERS["llamacpp"]), default_protocol(PROPOSERS["hand-rule"])
     ('assisted', 'paper')
     """
-    return "assisted" if "assisted" in kind.protocols else kind.protocols[0]
+    return DEFAULT.name if DEFAULT.name in kind.protocols else kind.protocols[0]
 
 
 def _file_identity(*paths: str | Path | None) -> tuple[Any, ...]:
@@ -139,13 +141,10 @@ class Agent:
         self.protocol = protocol
         self.route = route_mode(self.kind, route, trust_router)
         self.trust_router = trust_router
-        if "adapter" in self.kind.options:
-            from controlagent.llm.factory import protocol_adapter
-
-            adapter = protocol_adapter(self.kind.name, model, adapter, protocol)
         start = time.perf_counter()
-        self._proposer: Any = make_proposer(self.kind.name, on_load=progress, model=model, adapter=adapter,
-                                            base_url=base_url, api_key_env=api_key_env, n_threads=n_threads)
+        self._proposer: Any = protocol_proposer(self.kind.name, protocol, on_load=progress, model=model,
+                                                adapter=adapter, base_url=base_url, api_key_env=api_key_env,
+                                                n_threads=n_threads)
         self.load_seconds = time.perf_counter() - start
         self._unreported_load = self.load_seconds  # the next design reports it
         self._closed = False
@@ -256,8 +255,6 @@ class Agent:
                              backend=proposer.backend, model=proposer.model, protocol=self.protocol,
                              **rt.to_dict(), routing=mode, load_seconds=load_s, route_seconds=route_s)
                     result = run_design(g, req, proposer, spec, options, trace=tw, on_iteration=on_iteration)
-        from controlagent.api import design_outcome
-
         return design_outcome(g, req, rt, result, proposer, self.protocol, out_dir, trace_path, load_s, route_s, mode)
 
     def close(self) -> None:

@@ -14,18 +14,13 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Callable, Sequence
 
+from controlagent.protocols import NO_LLM, paper_rows_apply
 from controleval import metrics
-from controleval.metrics import HEADINGS, OVERALL, Stats
-from controleval.report import (COLUMNS, NO_LLM, PAPER, RunData, _cell, load_run, reference_note,
-                                reference_rows)
+from controleval.metrics import OVERALL, Stats
+from controleval.rundata import COLUMNS, SHORT, RunData, cell, load_run, reference_note, reference_rows
 from controleval.runner import RunError
 from controleval.tasks import ALL_TYPES, TASK_TYPES
 
-#: Short names of the task types for table rows and chart ticks (unambiguous, unlike the paper's).
-SHORT: dict[str, str] = dict(zip(TASK_TYPES, (
-    "1st stb fast", "1st stb mod", "1st stb slow", "2nd stb fast", "2nd stb mod", "2nd stb slow",
-    "1st ustb", "2nd ustb", "1st delay", "higher"))) | {
-    t: h for t, h in HEADINGS.items() if t not in TASK_TYPES} | {OVERALL: "overall"}
 
 
 @dataclass
@@ -116,10 +111,10 @@ def _references(runs: Sequence[RunData], extra: Sequence[str]) -> tuple[list[str
     for r in runs:
         method = r.manifest.get("method") or ""
         name = metrics.PAPER_NAME.get(method)
-        if name is None and r.protocol == PAPER and method in METHODS and METHODS[method].llm \
+        if name is None and paper_rows_apply(r.protocol) and method in METHODS and METHODS[method].llm \
                 and METHODS[method].kind == "loop":
             name = "ControlAgent"  # the agent loop under the paper protocol is the paper's experiment
-        if name is not None and r.protocol in (PAPER, NO_LLM) and name not in wanted:
+        if name is not None and (paper_rows_apply(r.protocol) or r.protocol == NO_LLM) and name not in wanted:
             wanted.append(name)
     return reference_rows(runs, wanted), wanted
 
@@ -135,7 +130,7 @@ def _type_table(names: Sequence[str], tables: Sequence[dict[str, Stats]], pick: 
         vals = [pick(tab[t]) if t in tab else None for tab in tables]
         if all(tab.get(t) is None for tab in tables):
             continue
-        cells = [_cell(v, digits) for v in vals] + [_cell(r.get(t), digits) for r in refs.values()]
+        cells = [cell(v, digits) for v in vals] + [cell(r.get(t), digits) for r in refs.values()]
         if diffs:
             cells += ["-" if v is None or vals[0] is None else f"{v - vals[0]:+.{digits}f}" for v in vals[1:]]
         lines.append("| " + " | ".join([SHORT.get(t, t) if t != OVERALL else OVERALL, *cells]) + " |")
@@ -162,9 +157,9 @@ def render(runs: Sequence[RunData], paper: Sequence[str] = (), chart: Path | Non
         m, s = r.manifest, tab[OVERALL]
         info.append(f"| {n} | {m.get('method')} | {r.protocol} | {m.get('backend')} | {m.get('model')} | "
                     f"{m.get('adapter') or '-'} | {(m.get('tasks') or {}).get('source')} | "
-                    f"{len({row.trial for row in r.rows})} | {len(r.rows)} | {_cell(s.asr)} | {_cell(s.agsr)} | "
-                    f"{_cell(s.first_design)} | {_cell(s.mean_iterations, 2)} | {_cell(s.tokens_per_task, 0)} | "
-                    f"{_cell(s.seconds_per_task, 2)} |")
+                    f"{len({row.trial for row in r.rows})} | {len(r.rows)} | {cell(s.asr)} | {cell(s.agsr)} | "
+                    f"{cell(s.first_design)} | {cell(s.mean_iterations, 2)} | {cell(s.tokens_per_task, 0)} | "
+                    f"{cell(s.seconds_per_task, 2)} |")
     parts = ["# ControlEval comparison", "\n".join(info)]
     if warnings:
         parts.append("\n".join(f"> warning: {w}" for w in warnings))
@@ -203,7 +198,7 @@ def _paper_reference(run: RunData) -> list[float | None] | None:
     None for any run outside the paper protocol (assisted, or without an LLM), and for a run
     with task types the paper does not have (the engineering suite).
     """
-    if run.protocol != PAPER or not _controleval_only([run]):
+    if not paper_rows_apply(run.protocol) or not _controleval_only([run]):
         return None
     name = metrics.PAPER_NAME.get(run.manifest.get("method") or "")
     if name is None or name == "PIDtune" or name not in metrics.PAPER_ASR:

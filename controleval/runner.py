@@ -44,10 +44,12 @@ from importlib import metadata, resources
 from pathlib import Path
 from typing import Any, Callable, Iterable, Iterator, Mapping, Sequence, TextIO
 
+from controlagent.agents.proposers import PROPOSERS
 from controlagent.errors import ControlAgentError
 from controlagent.limits import MAX_JOBS, MAX_TRIALS, MAX_WORKERS
 from controlagent.llm.runtime import physical_cores
 from controlagent.outputs import OutputError, open_fd, prepare_dir, write_text
+from controlagent.protocols import DEFAULT
 from controleval.methods import Row, RunConfig, Solver
 from controleval.tasks import ALL_TYPES, ENGINEERING_TYPES, TASK_TYPES, Task, dumps_tasks, load_tasks
 
@@ -213,7 +215,8 @@ def _versions() -> dict[str, str]:
 
 
 def _file_entry(name: str, path: Path) -> dict[str, str]:
-    from controlagent.models import file_sha256, load_registry
+    from controlagent.file_checks import file_sha256
+    from controlagent.models import load_registry
 
     entry = load_registry().entries.get(name)
     return {"name": name, "path": str(path), "sha256": entry.sha256 if entry is not None else file_sha256(path)}
@@ -227,8 +230,6 @@ def describe_backend(config: RunConfig) -> dict[str, Any]:
     """
     method = config.check()
     if method.proposer is not None:
-        from controlagent.agents.proposers import PROPOSERS
-
         kind = PROPOSERS[method.proposer]
         return {"backend": kind.name, "model": kind.model, "adapter": None, "base_url": None, "files": {}}
     if not method.llm:
@@ -239,10 +240,11 @@ def describe_backend(config: RunConfig) -> dict[str, Any]:
                                        base_url=config.base_url, api_key_env=config.api_key_env)
     base_url = None
     if cfg.backend == "openai":
-        from controlagent.llm.openai_http import _safe_url, check_base_url
+        from controlagent.llm.openai_http import check_base_url
+        from controlagent.redact import redact_url
 
         check_base_url(cfg.base_url)
-        base_url = _safe_url(cfg.base_url)
+        base_url = redact_url(cfg.base_url)
     out: dict[str, Any] = {"backend": cfg.backend, "model": cfg.model, "adapter": cfg.adapter,
                            "base_url": base_url, "files": {}}
     if cfg.backend == "llamacpp":
@@ -320,7 +322,7 @@ def read_manifest(run_dir: str | os.PathLike[str]) -> dict[str, Any]:
 
 
 def _check_identity(old: Mapping[str, Any], new: Mapping[str, Any], run_dir: Path) -> None:
-    old = {"protocol": "assisted", **old}  # manifests from before protocols were assisted runs
+    old = {"protocol": DEFAULT.name, **old}  # manifests from before protocols were assisted runs
     diffs = [f"{k}: {json.dumps(old.get(k))} there, {json.dumps(new.get(k))} now" for k in IDENTITY
              if old.get(k) != new.get(k)]
     if diffs:
@@ -542,7 +544,8 @@ def _execute(todo: list[tuple[Task, int]], config: RunConfig, run_dir: Path, wor
         finally:
             solver.close()
         return
-    if backend == "openai":
+    kind = PROPOSERS.get(backend)
+    if kind is not None and kind.threads:
         solvers: list[Solver] = []
         guard = threading.Lock()
 

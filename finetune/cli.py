@@ -7,20 +7,15 @@ from __future__ import annotations
 
 import json
 from pathlib import Path
-from typing import List, NoReturn, Optional
+from typing import List, Optional
 
 import typer
 
-from controlagent.cli_errors import cli_command
-from controlagent.errors import ControlAgentError
+from controlagent.cli_errors import cli_command, fail, input_error
+from controlagent.protocols import DEFAULT, PAPER
 
 finetune_app = typer.Typer(help="Fine-tune small local models with LoRA on the expert's design traces.",
                            no_args_is_help=True)
-
-
-def _fail(exc: Exception) -> NoReturn:
-    typer.echo(f"error: {exc}", err=True)
-    raise typer.Exit(2)
 
 
 def _seeds(text: str) -> list[int]:
@@ -28,7 +23,7 @@ def _seeds(text: str) -> list[int]:
     try:
         return [int(x) for x in text.split(",") if x.strip()]
     except ValueError:
-        _fail(ValueError(f"--seeds must be comma-separated integers, got {text!r}"))
+        fail(f"--seeds must be comma-separated integers, got {text!r}")
 
 
 @finetune_app.command("teacher")
@@ -43,7 +38,7 @@ def teacher_command(
     perturb: float = typer.Option(0.4, "--perturb", help="Share of tasks run a second time from a deliberately "
                                   "wrong first bandwidth (not trained on), so traces show recoveries from feedback."),
     quiet: bool = typer.Option(False, "--quiet", help="No progress bars."),
-    protocol: str = typer.Option("assisted", "--protocol", help="paper or assisted: the prompts the traces hold."),
+    protocol: str = typer.Option(DEFAULT.name, "--protocol", help="paper or assisted: the prompts the traces hold."),
     teacher: Optional[str] = typer.Option(None, "--teacher", help="Rule method that answers: expert or stepwise "
                                           "(default: expert when assisted, stepwise when paper)."),
     engineering: int = typer.Option(0, "--engineering", min=0, max=500, help="Also this many random plants of each "
@@ -62,8 +57,8 @@ def teacher_command(
                              perturb=perturb, progress=not quiet, protocol=protocol, teacher=teacher,
                              engineering=engineering):
             typer.echo(str(d))
-    except (ControlAgentError, ValueError) as exc:
-        _fail(exc)
+    except ValueError as exc:
+        input_error(exc)
 
 
 @finetune_app.command("collect")
@@ -71,7 +66,7 @@ def teacher_command(
 def collect_command(
     seeds: str = typer.Option(..., "--seeds", help="Comma-separated training seeds (never 0, the evaluation set)."),
     out: Path = typer.Option(..., "--out", help="Folder for one run directory per seed."),
-    protocol: str = typer.Option("paper", "--protocol", help="paper or assisted: the prompts the agent reads."),
+    protocol: str = typer.Option(PAPER.name, "--protocol", help="paper or assisted: the prompts the agent reads."),
     backend: Optional[str] = typer.Option(None, "--backend", help="llamacpp (default) or openai."),
     model: Optional[str] = typer.Option(None, "--model", help="Registry name or GGUF path; the served model's name "
                                         "for openai."),
@@ -110,8 +105,8 @@ def collect_command(
         for d in run_agent(seed_list, out, config, types=chosen, limit=limit, trials=trials, workers=workers,
                            engineering=engineering, progress=not quiet):
             typer.echo(str(d))
-    except (ControlAgentError, ValueError) as exc:
-        _fail(exc)
+    except ValueError as exc:
+        input_error(exc)
 
 
 @finetune_app.command("data")
@@ -131,10 +126,7 @@ def data_command(
     """
     from controlagent.finetune.data import build_dataset
 
-    try:
-        stats = build_dataset(runs, out, include_failed=include_failed, validation=validation, seed=seed, keep=keep)
-    except ControlAgentError as exc:
-        _fail(exc)
+    stats = build_dataset(runs, out, include_failed=include_failed, validation=validation, seed=seed, keep=keep)
     typer.echo(json.dumps({k: stats[k] for k in ("train", "validation")}, indent=2))
 
 
@@ -163,8 +155,6 @@ def train_command(
     except KeyboardInterrupt:
         typer.echo("interrupted; continue with the same command and --resume", err=True)
         raise typer.Exit(130) from None
-    except ControlAgentError as exc:
-        _fail(exc)
 
 
 @finetune_app.command("export")
@@ -179,16 +169,13 @@ def export_command(
     """Write the LoRA as a GGUF adapter for llama.cpp (for --adapter, or llama.cpp's lora_path), with provenance."""
     from controlagent.finetune.export import export, register, write_provenance
 
-    try:
-        path = export(checkpoint, out, dtype)
-        typer.echo(str(path))
-        if register_as:
-            register(register_as, path, checkpoint, replace=replace)
-            typer.echo(f"registered {register_as}")
-        else:
-            write_provenance(path.stem, path, checkpoint)
-    except ControlAgentError as exc:
-        _fail(exc)
+    path = export(checkpoint, out, dtype)
+    typer.echo(str(path))
+    if register_as:
+        register(register_as, path, checkpoint, replace=replace)
+        typer.echo(f"registered {register_as}")
+    else:
+        write_provenance(path.stem, path, checkpoint)
 
 
 @finetune_app.command("eval")
@@ -203,7 +190,7 @@ def eval_command(
     limit: Optional[int] = typer.Option(None, "--limit", help="Only the first N tasks of each type."),
     max_iter: Optional[int] = typer.Option(None, "--max-iter", help="Iteration budget (default: the agents')."),
     workers: int = typer.Option(1, "--workers", help="Parallel worker processes."),
-    protocol: str = typer.Option("assisted", "--protocol", help="paper or assisted: the protocol base, adapter and "
+    protocol: str = typer.Option(DEFAULT.name, "--protocol", help="paper or assisted: the protocol base, adapter and "
                                  "the loop references run in."),
     reference: Optional[str] = typer.Option(None, "--reference", help="Methods without an LLM to run alongside "
                                             "(comma-separated; empty for none; default expert,pidtune when "
@@ -219,57 +206,16 @@ def eval_command(
     """
     import sys
 
-    from controleval.methods import RunConfig
-    from controleval.report import compare
-    from controleval.runner import load_task_set, run
-
-    from controleval.methods import get_method
-
+    from controlagent.finetune.evaluation import eval_plan, run_plan
     from controleval.cli import parse_types
 
     selected = parse_types(types)
-    if reference is None:
-        reference = "expert,stepwise,hand-rule,pidtune" if protocol == "paper" else "expert,pidtune"
-    if adapter is None:
-        from controlagent.models import load_registry
-
-        try:
-            registry = load_registry()
-        except ControlAgentError as exc:
-            _fail(exc)
-            return
-        adapter = registry.paper_adapter if protocol == "paper" else registry.default_adapter
-        if adapter is None:
-            _fail(ControlAgentError(f"the registry has no shipped {protocol}-protocol adapter; name one with --adapter"))
-            return
-    plan: list[tuple[str, RunConfig]] = []
-    loop = dict(max_iter=max_iter, compact=True, protocol=protocol)
-    if not skip_base:
-        plan.append(("base", RunConfig("controlagent", "llamacpp", model, "none", **loop)))
-    plan.append(("adapter", RunConfig("controlagent", "llamacpp", model, adapter, **loop)))
-    try:
-        for m in (x.strip() for x in reference.split(",")):
-            if m:
-                plan.append((m, RunConfig(m, protocol=protocol if protocol in get_method(m).protocols else None)))
-        task_set = load_task_set(tasks)
-        for name, config in plan:
-            config.check()
-            if not quiet:
-                typer.echo(f"== {name}", err=True)
-            run(task_set, config, out / name, types=selected, limit=limit, workers=workers, command=sys.argv,
-                progress=None if quiet else sys.stderr)
-        text = compare([out / name for name, _ in plan], paper=("ControlAgent",))
-    except ControlAgentError as exc:
-        _fail(exc)
-        return
-    (out / "compare.md").write_text(text, encoding="utf-8")
+    adapter, plan = eval_plan(protocol, adapter, model, reference=reference, skip_base=skip_base, max_iter=max_iter)
+    text = run_plan(plan, tasks, out, types=selected, limit=limit, workers=workers, command=sys.argv,
+                    progress=None if quiet else sys.stderr)
     typer.echo(text)
     if record:
         from controlagent.finetune.export import record_scores
 
-        try:
-            path = record_scores(adapter, {name: out / name for name, _ in plan}, sys.argv, out.name)
-        except (ControlAgentError, OSError) as exc:
-            _fail(exc)
-            return
+        path = record_scores(adapter, {name: out / name for name, _ in plan}, sys.argv, out.name)
         typer.echo(f"scores recorded in {path}")

@@ -15,8 +15,9 @@ import re
 from pathlib import Path
 from typing import Any
 
+from controlagent.finetune.checkpoints import META
 from controlagent.finetune.data import FinetuneError
-from controlagent.finetune.train import META
+from controlagent.protocols import DEFAULT
 
 MODULES = {
     "self_attn.q_proj": "attn_q", "self_attn.k_proj": "attn_k", "self_attn.v_proj": "attn_v",
@@ -168,7 +169,7 @@ def provenance(name: str, adapter: str | Path, checkpoint: str | Path) -> dict[s
     ``segments`` (start step, end step, seconds), the last ten training losses, and the
     validation loss at each checkpoint (``val_losses``) and at the end (``final_val_loss``).
     """
-    from controlagent.models import sha256_file
+    from controlagent.file_checks import sha256_file
 
     meta = json.loads((Path(checkpoint) / META).read_text("utf-8"))
     stats = (meta.get("dataset") or {}).get("stats") or {}
@@ -176,7 +177,7 @@ def provenance(name: str, adapter: str | Path, checkpoint: str | Path) -> dict[s
             "base_sha256": meta["base_sha256"], "step": meta["step"], "final_losses": meta.get("losses", [])[-10:],
             "final_val_loss": meta.get("val_loss"), "val_losses": meta.get("val_losses", []),
             "train_seconds": meta.get("train_seconds"), "segments": meta.get("segments"), "recipe": meta["recipe"],
-            "teacher_seeds": stats.get("teacher_seeds", []), "protocols": stats.get("protocols", ["assisted"]),
+            "teacher_seeds": stats.get("teacher_seeds", []), "protocols": stats.get("protocols", [DEFAULT.name]),
             "init_adapter": meta.get("init_adapter"), "dataset": meta["dataset"]})
 
 
@@ -205,7 +206,7 @@ def record_scores(adapter: str, runs: dict[str, Path], command: list[str], label
     provenance, under ``controleval[label]`` (one entry per evaluation folder)."""
     from controlagent.models import resolve_model
     from controleval import metrics
-    from controleval.report import load_run
+    from controleval.rundata import load_run
 
     path = provenance_path(resolve_model(adapter).path)
     if not path.is_file():

@@ -2,7 +2,8 @@
 
 Every kind of proposer is a :class:`ProposerKind` in :data:`PROPOSERS`, built by one
 factory, :func:`make_proposer`; the CLI, the library API and the benchmark all go
-through it, so no caller knows a proposer by name. A kind lists the options it uses and
+through it (by :func:`protocol_proposer`, which adds the protocol's checks and adapter),
+so no caller knows a proposer by name. A kind lists the options it uses and
 refuses the others, so a flag is never silently ignored. Chat backends registered with
 :func:`controlagent.llm.factory.register_backend` (or by entry point) but not listed
 here are built as chat proposers that take every option.
@@ -20,8 +21,10 @@ from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
 
-from controlagent.agents.loop import PROTOCOLS, Answer, DesignContext, LoopOptions
+from controlagent.agents.loop import Answer, DesignContext, LoopOptions
+from controlagent.agents.specs import OMEGA_L
 from controlagent.config import ConfigError, load_config
+from controlagent.protocols import NAMES, PAPER, check_protocol
 
 
 class ChatProposer:
@@ -48,7 +51,7 @@ class ChatProposer:
 
 
 #: The protocols each rule runs in: the expert in both, the others are paper-protocol rules.
-RULE_PROTOCOLS: dict[str, tuple[str, ...]] = {"expert": PROTOCOLS, "stepwise": ("paper",), "hand-rule": ("paper",)}
+RULE_PROTOCOLS: dict[str, tuple[str, ...]] = {"expert": NAMES, "stepwise": (PAPER.name,), "hand-rule": (PAPER.name,)}
 
 #: Rule proposers by name: the module and function that answer (imported late: the expert is heavy).
 RULES: dict[str, tuple[str, str]] = {
@@ -113,15 +116,10 @@ class RuleProposer:
             rng = self._rng(context)
             if rng.random() < self.perturb:
                 factor = math.exp(rng.choice((-1, 1)) * rng.uniform(0.7, 2.5))
-                parameter = [min(parameter[0] * factor, 1e4), *parameter[1:]]
+                parameter = [min(parameter[0] * factor, OMEGA_L.high), *parameter[1:]]
                 design, teach = "A deliberately off-target bandwidth, to learn from the feedback.", False
         parsed = {"design": design, "parameter": [float(f"{v:.6g}") for v in parameter]}
         return Answer(json.dumps(parsed), parsed, None, 0, 0, time.perf_counter() - start, teach=teach)
-
-
-def ExpertProposer(perturb: float = 0.0, seed: int = 0) -> RuleProposer:  # noqa: N802 - the old name
-    """The expert engineer as a proposer (a :class:`RuleProposer` with ``rule="expert"``)."""
-    return RuleProposer("expert", perturb, seed)
 
 
 # --------------------------------------------------------------------------- the registry
@@ -145,6 +143,9 @@ class ProposerKind:
         ``build(name, seed, **options) -> proposer``.
     protocols : tuple of str
         The protocols it runs in (:func:`check_kind_protocol` refuses the others).
+    threads : bool
+        Parallel workers may share one process as threads (an HTTP client waits on the
+        network); otherwise each worker is a process of its own.
     """
 
     name: str
@@ -152,7 +153,8 @@ class ProposerKind:
     local: bool
     model: str | None
     build: Callable[..., Any]
-    protocols: tuple[str, ...] = PROTOCOLS
+    protocols: tuple[str, ...] = NAMES
+    threads: bool = False
 
     @property
     def llm(self) -> bool:
@@ -174,7 +176,7 @@ _ALL = frozenset({"model", "adapter", "base_url", "api_key_env", "n_threads"})
 
 PROPOSERS: dict[str, ProposerKind] = {k.name: k for k in (
     ProposerKind("llamacpp", frozenset({"model", "adapter", "n_threads"}), True, None, _build_chat),
-    ProposerKind("openai", frozenset({"model", "base_url", "api_key_env"}), False, None, _build_chat),
+    ProposerKind("openai", frozenset({"model", "base_url", "api_key_env"}), False, None, _build_chat, threads=True),
     *(ProposerKind(name, frozenset({"perturb"}), False, RuleProposer(name).model, _build_rule, RULE_PROTOCOLS[name])
       for name in RULES),
 )}
@@ -244,3 +246,23 @@ def make_proposer(backend: str | None = None, *, seed: int = 0, on_load: Callabl
     if kind.local and on_load is not None:
         on_load("loading model ...")
     return kind.build(kind.name, seed, **given)
+
+
+def protocol_proposer(backend: str | None, protocol: str, *, seed: int = 0,
+                      on_load: Callable[[str], None] | None = None, **options: Any) -> Any:
+    """The proposer ``backend`` names, set up for ``protocol``: the one way from a design's settings to a proposer.
+
+    The protocol must be one the backend runs in; on a backend that loads adapters, an
+    adapter not given is the protocol's (:func:`controlagent.llm.factory.protocol_adapter`).
+    The rest is :func:`make_proposer`'s. The library API and the benchmark both build here.
+
+    >>> protocol_proposer("stepwise", "paper").model
+    'stepwise'
+    """
+    kind = proposer_kind(backend)
+    check_kind_protocol(kind, check_protocol(protocol))
+    if "adapter" in kind.options:
+        from controlagent.llm.factory import protocol_adapter
+
+        options["adapter"] = protocol_adapter(kind.name, options.get("model"), options.get("adapter"), protocol)
+    return make_proposer(kind.name, seed=seed, on_load=on_load, **options)
