@@ -196,13 +196,9 @@ def assess(perf: Performance, req: Requirements) -> Assessment:
     else:
         v["settling_time"] = Verdict(True, ts, window, f"Settling time {ts:.4g} s lies inside [{lo:g}, {hi:g}] s.")
     if req.steadystate_error_max is not None:
-        e, emax = perf.steadystate_error, req.steadystate_error_max
-        ok = e is not None and e <= emax
-        msg = (f"Steady-state error {e:.3g} is within {emax:g}." if ok else
-               "The steady-state error is undefined because the loop is unstable." if e is None else
-               f"Steady-state error {e:.3g} exceeds {emax:g}: more low-frequency loop gain is needed.")
-        brief = "" if ok else "steadystate error undefined" if e is None else f"sse {e:.4g} over <= {emax:g}"
-        v["steadystate_error"] = Verdict(ok, e, f"<= {emax:g}", msg, brief)
+        v["steadystate_error"] = _at_most(
+            perf.steadystate_error, req.steadystate_error_max, "", ("Steady-state error", "sse", "steadystate error"),
+            "The steady-state error is undefined because the loop is unstable.", "more low-frequency loop gain is needed")
     if req.gain_margin_min is not None:
         gm, gmin = perf.gain_margin, req.gain_margin_min
         ok = gm >= gmin
@@ -210,14 +206,22 @@ def assess(perf: Performance, req: Requirements) -> Assessment:
                f"Gain margin {_db(gm)} is below the required {gmin:g} dB.")
         v["gain_margin"] = Verdict(ok, gm, f">= {gmin:g} dB", msg, "" if ok else f"GM {gm:.4g} short of >= {gmin:g} dB")
     if req.overshoot_max is not None:
-        os_, omax = perf.overshoot, req.overshoot_max
-        ok = os_ is not None and os_ <= omax
-        msg = (f"Overshoot {os_:.3g}% is within {omax:g}%." if ok else
-               "The overshoot is undefined because the response does not settle." if os_ is None else
-               f"Overshoot {os_:.3g}% exceeds {omax:g}%: the loop is too lightly damped.")
-        brief = "" if ok else "overshoot undefined" if os_ is None else f"overshoot {os_:.4g} over <= {omax:g}%"
-        v["overshoot"] = Verdict(ok, os_, f"<= {omax:g}%", msg, brief)
+        v["overshoot"] = _at_most(perf.overshoot, req.overshoot_max, "%", ("Overshoot", "overshoot", "overshoot"),
+                                  "The overshoot is undefined because the response does not settle.",
+                                  "the loop is too lightly damped")
     return Assessment(all(x.ok for x in v.values()), v)
+
+
+def _at_most(value: float | None, limit: float, unit: str, names: tuple[str, str, str], undefined: str,
+             remedy: str) -> Verdict:
+    """The verdict of an upper bound (steady-state error, overshoot); ``names`` = (message,
+    brief, brief-when-undefined) spellings of the figure, ``undefined`` the message without a value."""
+    title, short, missing = names
+    ok = value is not None and value <= limit
+    msg = (f"{title} {value:.3g}{unit} is within {limit:g}{unit}." if ok else undefined if value is None else
+           f"{title} {value:.3g}{unit} exceeds {limit:g}{unit}: {remedy}.")
+    brief = "" if ok else f"{missing} undefined" if value is None else f"{short} {value:.4g} over <= {limit:g}{unit}"
+    return Verdict(ok, value, f"<= {limit:g}{unit}", msg, brief)
 
 
 def _deg(x: float) -> str:

@@ -7,7 +7,7 @@ from __future__ import annotations
 
 import json
 from pathlib import Path
-from typing import List, Optional
+from typing import Callable, Iterable, List, Optional
 
 import typer
 
@@ -48,14 +48,18 @@ def teacher_command(
     """Run a rule-based teacher on generated tasks and keep its design traces."""
     from controlagent.finetune.data import run_teacher
 
-    seed_list = _seeds(seeds)
-    try:
-        from controleval.cli import parse_types
+    from controleval.cli import parse_types
 
-        chosen = parse_types(types)
-        for d in run_teacher(seed_list, out, compact=compact, types=chosen, limit=limit, workers=workers,
-                             perturb=perturb, progress=not quiet, protocol=protocol, teacher=teacher,
-                             engineering=engineering):
+    seed_list = _seeds(seeds)
+    _print_runs(lambda: run_teacher(seed_list, out, compact=compact, types=parse_types(types), limit=limit,
+                                    workers=workers, perturb=perturb, progress=not quiet, protocol=protocol,
+                                    teacher=teacher, engineering=engineering))
+
+
+def _print_runs(make: Callable[[], Iterable[Path]]) -> None:
+    """Print each run directory ``make`` writes; a ValueError there is bad input (one line)."""
+    try:
+        for d in make():
             typer.echo(str(d))
     except ValueError as exc:
         input_error(exc)
@@ -95,18 +99,17 @@ def collect_command(
     from controlagent.finetune.data import run_agent
 
     seed_list = _seeds(seeds)
-    try:
-        chosen = parse_types(types)
+
+    def collect() -> list[Path]:
         config = RunConfig("controlagent", backend=backend, model=model, adapter=adapter, base_url=base_url,
                            api_key_env=api_key_env, temperature=temperature, protocol=protocol,
                            compact=(backend or "llamacpp") == "llamacpp" if compact is None else compact,
                            seed=seed_list[0] if seed_list else 0)
         config.check()
-        for d in run_agent(seed_list, out, config, types=chosen, limit=limit, trials=trials, workers=workers,
-                           engineering=engineering, progress=not quiet):
-            typer.echo(str(d))
-    except ValueError as exc:
-        input_error(exc)
+        return run_agent(seed_list, out, config, types=parse_types(types), limit=limit, trials=trials,
+                         workers=workers, engineering=engineering, progress=not quiet)
+
+    _print_runs(collect)
 
 
 @finetune_app.command("data")

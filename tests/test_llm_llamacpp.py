@@ -7,7 +7,7 @@ from pathlib import Path
 from typing import Any
 
 import pytest
-from llm_fixtures import DESIGN_MESSAGES, RAMBLING_MESSAGES, SMOLLM2, needs_llama_cpp, write_lora
+from llm_fixtures import DESIGN_MESSAGES, DESIGN_SCHEMA, RAMBLING_MESSAGES, SMOLLM2, needs_llama_cpp, write_lora
 
 from controlagent.llm.errors import LLMError, SchemaError
 from controlagent.llm.llamacpp import LlamaCppBackend
@@ -103,14 +103,7 @@ def test_system_message_reaches_the_prompt(local_backend: LlamaCppBackend) -> No
 
 @pytest.mark.llm
 def test_bounded_grammar_ends_the_answer_within_its_bound(local_backend: LlamaCppBackend) -> None:
-    schema = {
-        "type": "object",
-        "properties": {
-            "design": {"type": "string", "maxLength": 40},
-            "parameter": {"type": "array", "items": {"type": "number"}, "minItems": 2, "maxItems": 3},
-        },
-        "required": ["design", "parameter"],
-    }
+    schema = {**DESIGN_SCHEMA, "properties": {**DESIGN_SCHEMA["properties"], "design": {"type": "string", "maxLength": 40}}}
     result = local_backend.chat(RAMBLING_MESSAGES, schema=schema, temperature=0.0, seed=1, max_tokens=160)
     assert result.ok, result
     assert len(result.parsed["design"]) <= 40

@@ -95,6 +95,16 @@ def _check_bounds(schema: JsonSchema, path: str, low: str, high: str, *, integra
         raise SchemaError(f"{path}: {low} {values[low]} exceeds {high} {values[high]}")
 
 
+def _count_errors(path: str, n: int, schema: JsonSchema, key: str, below: str, above: str) -> list[str]:
+    """A count (items, characters) against the schema's ``min<key>``/``max<key>``."""
+    out = []
+    if n < schema.get(f"min{key}", 0):
+        out.append(f"{path}: {below.format(n=n)} min{key} {schema[f'min{key}']}")
+    if f"max{key}" in schema and n > schema[f"max{key}"]:
+        out.append(f"{path}: {above.format(n=n)} max{key} {schema[f'max{key}']}")
+    return out
+
+
 def validate(instance: Any, schema: JsonSchema, path: str = "$") -> list[str]:
     """Return the ways `instance` violates `schema` (empty when it conforms).
 
@@ -118,19 +128,14 @@ def validate(instance: Any, schema: JsonSchema, path: str = "$") -> list[str]:
     elif kind == "array":
         if not isinstance(instance, list):
             return [f"{path}: expected an array, got {_json_type(instance)}"]
-        if len(instance) < schema.get("minItems", 0):
-            errors.append(f"{path}: {len(instance)} items, fewer than minItems {schema['minItems']}")
-        if "maxItems" in schema and len(instance) > schema["maxItems"]:
-            errors.append(f"{path}: {len(instance)} items, more than maxItems {schema['maxItems']}")
+        errors.extend(_count_errors(path, len(instance), schema, "Items", "{n} items, fewer than", "{n} items, more than"))
         for index, item in enumerate(instance):
             errors.extend(validate(item, schema["items"], f"{path}[{index}]"))
     elif kind == "string":
         if not isinstance(instance, str):
             return [f"{path}: expected a string, got {_json_type(instance)}"]
-        if len(instance) < schema.get("minLength", 0):
-            errors.append(f"{path}: length {len(instance)} is below minLength {schema['minLength']}")
-        if "maxLength" in schema and len(instance) > schema["maxLength"]:
-            errors.append(f"{path}: length {len(instance)} exceeds maxLength {schema['maxLength']}")
+        errors.extend(_count_errors(path, len(instance), schema, "Length", "length {n} is below",
+                                    "length {n} exceeds"))
         if "enum" in schema and instance not in schema["enum"]:
             errors.append(f"{path}: {instance!r} is not one of {schema['enum']}")
     elif kind in ("number", "integer"):
