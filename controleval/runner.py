@@ -44,7 +44,7 @@ from importlib import metadata, resources
 from pathlib import Path
 from typing import Any, Callable, Iterable, Iterator, Mapping, Sequence, TextIO
 
-from controlagent.agents.proposers import PROPOSERS
+from controlagent.agents.proposers import PROPOSERS, proposer_kind
 from controlagent.errors import ControlAgentError
 from controlagent.limits import MAX_JOBS, MAX_TRIALS, MAX_WORKERS
 from controlagent.llm.runtime import physical_cores
@@ -239,7 +239,8 @@ def describe_backend(config: RunConfig) -> dict[str, Any]:
     cfg = load_config().with_overrides(backend=config.backend, model=config.model, adapter=config.adapter,
                                        base_url=config.base_url, api_key_env=config.api_key_env)
     base_url = None
-    if cfg.backend == "openai":
+    kind = proposer_kind(cfg.backend)
+    if kind.remote:
         from controlagent.llm.openai_http import check_base_url
         from controlagent.redact import redact_url
 
@@ -247,7 +248,7 @@ def describe_backend(config: RunConfig) -> dict[str, Any]:
         base_url = redact_url(cfg.base_url)
     out: dict[str, Any] = {"backend": cfg.backend, "model": cfg.model, "adapter": cfg.adapter,
                            "base_url": base_url, "files": {}}
-    if cfg.backend == "llamacpp":
+    if kind.local:
         from controlagent.models import chosen_adapter, load_registry, resolve_model
 
         registry = load_registry()

@@ -146,6 +146,8 @@ class ProposerKind:
     threads : bool
         Parallel workers may share one process as threads (an HTTP client waits on the
         network); otherwise each worker is a process of its own.
+    remote : bool
+        It talks to a server at ``base_url`` (checked, and stored masked, before a run).
     """
 
     name: str
@@ -155,6 +157,7 @@ class ProposerKind:
     build: Callable[..., Any]
     protocols: tuple[str, ...] = NAMES
     threads: bool = False
+    remote: bool = False
 
     @property
     def llm(self) -> bool:
@@ -176,7 +179,8 @@ _ALL = frozenset({"model", "adapter", "base_url", "api_key_env", "n_threads"})
 
 PROPOSERS: dict[str, ProposerKind] = {k.name: k for k in (
     ProposerKind("llamacpp", frozenset({"model", "adapter", "n_threads"}), True, None, _build_chat),
-    ProposerKind("openai", frozenset({"model", "base_url", "api_key_env"}), False, None, _build_chat, threads=True),
+    ProposerKind("openai", frozenset({"model", "base_url", "api_key_env"}), False, None, _build_chat, threads=True,
+                 remote=True),
     *(ProposerKind(name, frozenset({"perturb"}), False, RuleProposer(name).model, _build_rule, RULE_PROTOCOLS[name])
       for name in RULES),
 )}
