@@ -149,9 +149,11 @@ def portable(value: Any) -> Any:
     >>> import os
     >>> portable({"a": [os.path.join(os.getcwd(), "runs", "x")], "b": "/elsewhere/bin/controlagent eval"})
     {'a': ['runs/x'], 'b': 'controlagent eval'}
+    >>> portable({os.path.join(os.getcwd(), "runs", "t"): 1})  # keys too (a dataset's sources)
+    {'runs/t': 1}
     """
     if isinstance(value, dict):
-        return {k: portable(v) for k, v in value.items()}
+        return {portable(k): portable(v) for k, v in value.items()}
     if isinstance(value, list):
         return [portable(v) for v in value]
     if isinstance(value, str) and value.startswith("/"):
