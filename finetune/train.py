@@ -344,9 +344,7 @@ def initialise(model: Any, recipe: Recipe) -> None:
     path = _init_file(recipe)
     if path is None:
         return
-    cfg = model.config
-    arch = {"n_head": cfg.num_attention_heads, "n_head_kv": cfg.num_key_value_heads, "model_type": cfg.model_type}
-    state, alpha = adapter_state(path, arch)
+    state, alpha = adapter_state(path, architecture(model.config))
     ranks = {v.shape[0] for k, v in state.items() if ".lora_A." in k}
     if ranks != {recipe.r} or abs(alpha - recipe.alpha) > 1e-6:
         raise FinetuneError(f"init_adapter {recipe.init_adapter!r} has r={sorted(ranks)} alpha={alpha:g}; "
@@ -359,7 +357,14 @@ def initialise(model: Any, recipe: Recipe) -> None:
     set_peft_model_state_dict(model, {k: torch.from_numpy(v) for k, v in state.items()})
 
 
-def _meta(recipe: Recipe, resolved: Any, model: Any, step: int, history: History) -> dict[str, Any]:
+def architecture(cfg: Any) -> dict[str, Any]:
+    """The base model's shape a checkpoint records (heads for the Q/K row order, layers, width)."""
+    return {"n_head": cfg.num_attention_heads, "n_head_kv": cfg.num_key_value_heads,
+            "n_layer": cfg.num_hidden_layers, "hidden": cfg.hidden_size, "model_type": cfg.model_type}
+
+
+def _meta(recipe: Recipe, resolved: Any, model: Any, step: int, history: History,
+          init: dict[str, Any] | None) -> dict[str, Any]:
     from controlagent.file_checks import sha256_file
 
     cfg = model.config
@@ -369,12 +374,10 @@ def _meta(recipe: Recipe, resolved: Any, model: Any, step: int, history: History
         "recipe": asdict(recipe), "losses": history.losses, "train_seconds": round(history.seconds, 3),
         "segments": history.segments, "val_losses": history.val_losses,
         "val_loss": history.val_losses[-1]["loss"] if history.val_losses else None,
-        "init_adapter": _init_record(recipe),
+        "init_adapter": init,
         "dataset": {"path": recipe.dataset,
                     "stats": json.loads(stats.read_text("utf-8")) if stats.is_file() else None},
-        "architecture": {"n_head": cfg.num_attention_heads, "n_head_kv": cfg.num_key_value_heads,
-                         "n_layer": cfg.num_hidden_layers, "hidden": cfg.hidden_size,
-                         "model_type": cfg.model_type},
+        "architecture": architecture(cfg),
     }
 
 
@@ -484,8 +487,6 @@ def _train(recipe: Recipe, resume: bool, progress: TextIO | None) -> Path:
     config = LoraConfig(r=recipe.r, lora_alpha=recipe.alpha, lora_dropout=recipe.dropout,
                         target_modules=list(recipe.target_modules), bias="none", task_type="CAUSAL_LM")
     model = get_peft_model(model, config).to(device)
-    if not resume or latest_checkpoint(out) is None:
-        initialise(model, recipe)
     params = [p for p in model.parameters() if p.requires_grad]
     optimizer = torch.optim.AdamW(params, lr=recipe.lr, weight_decay=recipe.weight_decay)
 
@@ -509,6 +510,9 @@ def _train(recipe: Recipe, resume: bool, progress: TextIO | None) -> Path:
             print(f"resumed from {ck} at step {step}", file=progress, flush=True)
         if ck.name == "final" and step >= total:
             return ck  # nothing left to train
+    else:
+        initialise(model, recipe)  # in place: the optimizer holds these same tensors
+    init = _init_record(recipe)  # hashed once, recorded at every save
     resumed = step  # a fresh scheduler counts from 0; the schedule continues where the run stopped
     schedule = torch.optim.lr_scheduler.LambdaLR(optimizer, lambda s: lr_factor(recipe, s + resumed, total))
     bare = model
@@ -528,7 +532,7 @@ def _train(recipe: Recipe, resume: bool, progress: TextIO | None) -> Path:
                 if progress and loss is not None:
                     print(f"step {step}/{total} val_loss {loss:.4f} ({len(val)} validation examples)",
                           file=progress, flush=True)
-            save_checkpoint(bare, optimizer, where, _meta(recipe, resolved, bare, step, history))
+            save_checkpoint(bare, optimizer, where, _meta(recipe, resolved, bare, step, history, init))
 
     model.train()
     with _stop_requests(enabled=acc is None) as stop:

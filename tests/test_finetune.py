@@ -208,6 +208,13 @@ def check_init_adapter_round_trip(recipe: object, final: Path, adapter: Path) ->
         assert np.array_equal(value.astype(np.float16), second[name].astype(np.float16)), name
     with pytest.raises(FinetuneError, match="the recipe says r=8"):
         initialise(model, dataclasses.replace(again, r=8))
+    from controlagent.file_checks import sha256_file
+    from controlagent.finetune.train import train
+
+    more = train(dataclasses.replace(again, out=str(final.parent / "again"), max_steps=1), progress=False)
+    meta, before = (json.loads((d / "controlagent.json").read_text()) for d in (more, final))
+    assert meta["init_adapter"] == {"adapter": str(adapter), "sha256": sha256_file(adapter)}
+    assert meta["losses"][0] < before["losses"][0] / 4  # it starts from the trained weights, not zeros
 
 
 @pytest.mark.llm
