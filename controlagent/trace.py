@@ -14,8 +14,10 @@ Every record carries ``"trace_version": 1`` and ``"kind"``:
   ``teach`` (false for a teacher's deliberately wrong start, which is never trained on;
   added within version 1, so a missing field reads as true).
 * ``"resample"``: ``task``, ``iteration``, ``repeats`` (the memory line an answer
-  repeated), ``raw_answer``, ``tokens``: a model call whose answer repeated a measured
-  design, so it was asked again (same prompt, another seed) instead of being measured.
+  repeated, or null), ``slips`` (the wrong steps of its ``design``, added within version
+  1, so a missing field reads as none), ``raw_answer``, ``tokens``: a model call whose
+  answer repeated a measured design or, in the paper protocol, wrote a step with a wrong
+  result, so it was asked again (same prompt, another seed) instead of being measured.
 * ``"final"``: ``task``, ``agent``, ``success``, ``iterations``, ``resamples``, ``parameter``,
   ``controller``, ``metrics``, ``verdicts``, ``reason``, ``tokens``, ``seconds``.
 

@@ -18,6 +18,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, Iterable, Iterator, Sequence, TextIO
 
+from controlagent.arithmetic import slips
 from controlagent.errors import ControlAgentError
 from controlagent.protocols import DEFAULT, get as get_protocol
 from controlagent.trace import read_trace
@@ -239,6 +240,10 @@ class Trajectory:
     verified: bool  # it succeeded, and Python confirmed that from the trace's numbers
 
 
+def _design_text(parsed: Any) -> str:
+    return parsed.get("design", "") if isinstance(parsed, dict) else ""
+
+
 def trajectory_from_trace(path: Path) -> Trajectory | None:
     """One trace file as a trajectory; None when it is unfinished."""
     records = list(read_trace(path))
@@ -254,6 +259,8 @@ def trajectory_from_trace(path: Path) -> Trajectory | None:
             continue
         if r.get("teach") is False:
             continue  # a teacher's deliberate bad start: its prompt-answer pair is not a target
+        if slips(_design_text(r.get("parsed"))):
+            continue  # a step with a wrong result (the loop measured it anyway): not a target
         msgs = [{"role": m["role"], "content": m["content"]} for m in r["messages"]]
         out.append(Example(msgs, r["raw_answer"], task, int(r.get("agent") or 0), int(r.get("iteration") or 0),
                            str(path)))

@@ -85,6 +85,22 @@ def test_perturbed_share_is_exact_and_seeded() -> None:
         perturbed_tasks(tasks, 1.5, 1)
 
 
+def test_an_answer_with_a_wrong_written_step_is_not_a_target(tmp_path: Path) -> None:
+    from controlagent.finetune.data import trajectory_from_trace
+    from controlagent.trace import TraceWriter
+
+    chat = [{"role": "user", "content": "Plant: G(s) = 5/(s + 2)"}]
+    with TraceWriter(tmp_path / "t.jsonl") as tw:
+        for k, design in enumerate(["slow: 2*0.4 = 0.9", "slow: 2*0.45 = 0.9"], 1):
+            answer = {"design": design, "parameter": [0.9, 3.0]}
+            tw.write("iteration", task="t", agent=1, iteration=k, messages=chat, raw_answer=json.dumps(answer),
+                     parsed=answer)
+        tw.write("final", task="t", success=True)
+    t = trajectory_from_trace(tmp_path / "t.jsonl")
+    assert t is not None and t.iterations == 2
+    assert [json.loads(e.answer)["design"] for e in t.examples] == ["slow: 2*0.45 = 0.9"]
+
+
 def test_teacher_traces_become_a_dataset(tmp_path: Path) -> None:
     pytest.importorskip("datasets")
     from controlagent.finetune.data import build_dataset

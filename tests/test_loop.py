@@ -161,6 +161,22 @@ def test_a_repeated_design_is_resampled_not_measured_again(tmp_path):
     assert result.to_dict()["resamples"] == 2
 
 
+def test_a_wrong_written_step_is_resampled_in_the_paper_protocol_only(tmp_path):
+    answers = [ans(0.5, 3.16, design="slow: 2*0.25 = 0.9"), ans(3.0, 3.16, design="slow: 2*1.5 = 3")]
+    path = tmp_path / "trace.jsonl"
+    with TraceWriter(path) as tw:
+        result = run_design(DEMO, REQ, Sampling(answers), options=LoopOptions(protocol="paper"), trace=tw, task="t")
+    assert result.success and result.iterations == 1 and result.resamples == 1
+    recs = list(read_trace(path))
+    assert [r["kind"] for r in recs] == ["resample", "iteration", "final"]
+    assert recs[0]["slips"] == ["2*0.25 = 0.9"] and recs[0]["repeats"] is None
+    assisted = run_design(DEMO, REQ, Sampling(answers), options=LoopOptions(protocol="assisted"))
+    assert assisted.resamples == 0 and assisted.attempts[0].parameter == [0.5, 3.16]
+    right = run_design(DEMO, REQ, Sampling([ans(3.0, 3.16, design="slow: 2*1.5 = 3")]),
+                       options=LoopOptions(protocol="paper"))
+    assert right.resamples == 0 and right.success
+
+
 def test_resampling_gives_up_after_its_limit_and_rules_are_never_resampled():
     stuck = Sampling([ans(0.5, 3.16)] * 4 + [ans(3.0, 3.16)])
     result = run_design(DEMO, REQ, stuck)

@@ -21,6 +21,7 @@ from controlagent.agents.specs import AGENTS, AgentSpec
 from controlagent.agents.table import Candidate, design_table, render_table
 from controlagent import protocols
 from controlagent.analysis import evaluate
+from controlagent.arithmetic import slips
 from controlagent.errors import ControlAgentError
 from controlagent.loopshape import Controller, loop_shaping
 from controlagent.memory import Attempt, DesignMemory, best_attempt, number, round_to
@@ -104,7 +105,7 @@ class DesignResult:
     completion_tokens: int = 0
     seconds: float = 0.0
     knob_names: Sequence[str] = field(default_factory=tuple)
-    resamples: int = 0  # model calls whose answer repeated a measured design (not evaluated)
+    resamples: int = 0  # model calls asked again (a repeated design or a wrong step), never measured
 
     def to_dict(self) -> dict[str, Any]:
         b = self.best
@@ -220,7 +221,7 @@ def realise(answer: Answer, spec: AgentSpec, plant: Plant, req: Requirements, py
     return Attempt(values, perf, assess(perf, req), controller, design)
 
 
-#: Extra model calls per iteration while the answer repeats a design already measured.
+#: Extra model calls per iteration while the answer repeats a measured design or slips (:func:`rejection`).
 MAX_RESAMPLES = 2
 #: The sampling temperature of such a call (at least): a repeat at T = 0.2 tends to repeat again.
 RESAMPLE_TEMPERATURE = 0.8
@@ -247,6 +248,25 @@ def repeats(parsed: Any, attempts: Sequence[Attempt]) -> int | None:
         if all(math.isclose(v, w, rel_tol=REPEAT_TOLERANCE, abs_tol=1e-12) for v, w in zip(values, a.parameter)):
             return i + 1
     return None
+
+
+def rejection(parsed: Any, attempts: Sequence[Attempt], arithmetic: bool) -> dict[str, Any] | None:
+    """Why an answer is asked again rather than measured, or None to measure it.
+
+    ``{"repeats": line}`` when it repeats a measured design; with ``arithmetic`` (the
+    paper protocol, where the model works the knobs out), ``{"slips": [...]}`` when a
+    step written in its ``design`` has a wrong result (:func:`controlagent.arithmetic.slips`).
+
+    >>> rejection({"design": "slow: 2*0.4 = 0.9", "parameter": [0.9, 3]}, [], True)
+    {'slips': ['2*0.4 = 0.9']}
+    >>> rejection({"design": "slow: 2*0.4 = 0.9", "parameter": [0.9, 3]}, [], False) is None
+    True
+    """
+    line = repeats(parsed, attempts)
+    if line is not None:
+        return {"repeats": line}
+    wrong = slips(parsed.get("design")) if arithmetic and isinstance(parsed, dict) else []
+    return {"slips": wrong} if wrong else None
 
 
 def resample_options(options: LoopOptions, n: int) -> LoopOptions:
@@ -294,6 +314,7 @@ def _run_design(plant: Plant, req: Requirements, proposer: Proposer, spec: Agent
     schema = spec.schema() if options.python_agent else COEFFICIENT_SCHEMA
     start = time.perf_counter()
     ptok = ctok = resamples = 0
+    arithmetic = protocols.get(options.protocol).checks_arithmetic
     for k in range(1, budget + 1):
         table = current_table(spec, plant, req, memory, options)
         messages = build_messages(spec, plant, req, memory, options, table)
@@ -302,11 +323,12 @@ def _run_design(plant: Plant, req: Requirements, proposer: Proposer, spec: Agent
         ptok += answer.prompt_tokens
         ctok += answer.completion_tokens
         for n in range(1, MAX_RESAMPLES + 1 if getattr(proposer, "samples", False) else 1):
-            line = repeats(answer.parsed, memory.attempts) if options.python_agent else None
-            if line is None:
+            why = rejection(answer.parsed, memory.attempts, arithmetic) if options.python_agent else None
+            if why is None:
                 break
             if trace is not None:
-                trace.write("resample", task=task, iteration=k, repeats=line, raw_answer=answer.text,
+                trace.write("resample", task=task, iteration=k, repeats=why.get("repeats"),
+                            slips=why.get("slips", []), raw_answer=answer.text,
                             tokens={"prompt": answer.prompt_tokens, "completion": answer.completion_tokens})
             resamples += 1
             answer = proposer.propose(messages, schema, context, resample_options(options, n))

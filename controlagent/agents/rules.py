@@ -62,11 +62,22 @@ def _measured(history: Sequence[Any]) -> list[tuple[list[float], Any]]:
 
 def _start(agent: int, req: Requirements, again: bool) -> Proposal:
     hi = round_to(req.settling_time_max, 1)
-    w = min(round_to(FIRST / hi, 2), OMEGA_MAX)
+    w, step = _capped(round_to(FIRST / hi, 2), f"12/{number(hi)}")
     lead = agent in LEAD_AGENTS
     shape = "beta_b 3, beta_l 3" if lead else "beta_b 3"
-    text = f"{'start again' if again else 'start'}: 12/{number(hi)} = {number(w)}; {shape}"
+    text = f"{'start again' if again else 'start'}: {step}; {shape}"
     return Proposal(text, [w, 3.0] + ([3.0] if lead else []))
+
+
+def _capped(w: float, expression: str) -> tuple[float, str]:
+    """``w`` within the crossover bound, the step written so that its arithmetic stays true.
+
+    >>> _capped(14000.0, "2*7200")
+    (10000.0, '2*7200 = 14000, at most 10000')
+    """
+    if w <= OMEGA_MAX:
+        return w, f"{expression} = {number(w)}"
+    return OMEGA_MAX, f"{expression} = {number(w)}, at most {number(OMEGA_MAX)}"
 
 
 def _unstable_run(history: Sequence[Any]) -> int:
@@ -104,8 +115,8 @@ def _bandwidth(w: float, move: int, plant: Plant, req: Requirements, pts: list[t
         if above and below:
             a, b = max(below), min(above)
             return _middle(a, b)
-        m = min(round_to(2 * w, 2), OMEGA_MAX)
-        return m, f"{why}: 2*{number(w)} = {number(m)}"
+        m, step = _capped(round_to(2 * w, 2), f"2*{number(w)}")
+        return m, f"{why}: {step}"
     below = [x for x, d in dirs if d > 0 and x < w]
     above = [x for x, d in dirs if d < 0 and below and x > max(below)]
     if above and below:
