@@ -82,9 +82,36 @@ def paper_attempt(i: int, a: Attempt, req: Requirements, stable_plant: bool) -> 
         return f"#{i} {knobs} unstable"
     pm = "inf" if math.isinf(p.phase_margin) else _two(p.phase_margin)
     short = " short" if p.phase_margin < req.phase_margin_min else ""
-    ts = p.settling_time
-    side = "slow" if ts > req.settling_time_max else "fast" if ts < req.settling_time_min else "ok"
-    return f"#{i} {knobs} PM {pm} deg{short}, Ts {_two(ts)} s {side}"
+    return f"#{i} {knobs} PM {pm} deg{short}, Ts {_two(p.settling_time)} s {_side(a, req)}"
+
+
+def _side(a: Attempt, req: Requirements) -> str:
+    """A measured design's settling-time verdict: ``slow``, ``fast``, ``ok`` or ``unstable``."""
+    p = a.performance
+    ts = p.settling_time if p is not None and p.stable else None
+    if ts is None or not math.isfinite(ts):
+        return "unstable"
+    return "slow" if ts > req.settling_time_max else "fast" if ts < req.settling_time_min else "ok"
+
+
+def crossover_order(attempts: Sequence[Attempt], req: Requirements) -> str | None:
+    """The measured designs' crossovers in increasing order, each with its verdict.
+
+    The memory lines again, sorted by ``omega_L`` and cut to that knob: a slow and a fast
+    design that bracket the window stand next to each other. None below two designs.
+
+    >>> from controlagent.analysis import evaluate
+    >>> from controlagent.loopshape import loop_shaping
+    >>> from controlagent.plant import parse_plant
+    >>> g, req = parse_plant("5/(s+2)"), Requirements(60, 0.5, 3.0)
+    >>> crossover_order([Attempt([w, 3.0], evaluate(g, loop_shaping(g, w, 3.0))) for w in (20.0, 0.4, 4.0)], req)
+    'By omega_L: 0.4 slow, 4 ok, 20 fast'
+    """
+    seen = sorted({(round_to(a.parameter[0], 2), _side(a, req)) for a in attempts
+                   if a.performance is not None and a.parameter})
+    if len(seen) < 2:
+        return None
+    return "By omega_L: " + ", ".join(f"{number(w)} {side}" for w, side in seen)
 
 
 def round_to(x: float, digits: int) -> float:
@@ -137,7 +164,8 @@ class DesignMemory:
     def render(self, compact: bool = False, paper: tuple[Requirements, bool] | None = None) -> list[str]:
         """Memory lines; ``paper`` = (requirements, plant is stable) gives the paper-protocol form."""
         if paper is not None:
-            return [paper_attempt(i + 1, a, *paper) for i, a in enumerate(self.attempts)]
+            order = crossover_order(self.attempts, paper[0])
+            return [paper_attempt(i + 1, a, *paper) for i, a in enumerate(self.attempts)] + ([order] if order else [])
         if compact:
             return [brief_attempt(i + 1, a) for i, a in enumerate(self.attempts)]
         return [describe_attempt(i + 1, a, self.names) for i, a in enumerate(self.attempts)]

@@ -11,10 +11,12 @@ from controlagent.agents.loop import Answer, LoopOptions, build_messages, poles_
 from controlagent.agents.proposers import RuleProposer
 from controlagent.agents.rules import hand_rule, stepwise
 from controlagent.agents.specs import AGENTS
+from controlagent.analysis import evaluate
 from controlagent.errors import ControlAgentError
-from controlagent.memory import Attempt, DesignMemory, paper_attempt
+from controlagent.loopshape import loop_shaping
+from controlagent.memory import Attempt, DesignMemory, crossover_order, paper_attempt
 from controlagent.plant import parse_plant
-from controlagent.requirements import Requirements
+from controlagent.requirements import Requirements, assess
 from controleval.methods import RunConfig
 from controleval.runner import load_task_set, read_manifest, read_results, run
 
@@ -45,11 +47,15 @@ def test_paper_prompt_holds_plant_facts_memory_and_feedback_but_no_candidate_num
     assert "Poles: -2, -1±4.9j" in later and "Need: stable, PM >= 45 deg, Ts in [0.5, 6] s" in later
     assert "#1 [2, 3, 3] PM 0.36 deg short, Ts 460 s slow" in later and "Last design:" in later
     assert "Python options" not in later and "Row" not in later and "rescale" not in later
+    order = next(line for line in later.splitlines() if line.startswith("By omega_L: "))
+    crossovers = [float(item.split()[0]) for item in order.removeprefix("By omega_L: ").split(", ")]
+    assert crossovers == sorted(crossovers) and len(crossovers) == len(set(crossovers)) >= 3
+    assert "By omega_L:" not in proposer.prompts[1]  # one design tried: nothing to order
     # every number of the chat is the plant's, the requirements', the measured memory's, or a rule in words
     user = later.split("\n", 1)[1]
     allowed = {"12", "3", "2", "10", "0.7", "1", "0", "4"}  # constants of the written rules
     shown = set(re.findall(r"\d+(?:\.\d+)?", user))
-    memory = "\n".join(line for line in later.splitlines() if line.startswith(("#", "Last", "Plant", "Poles", "Need")))
+    memory = "\n".join(line for line in later.splitlines() if line.startswith(("#", "Last", "Plant", "Poles", "Need", "By omega_L")))
     assert shown <= set(re.findall(r"\d+(?:\.\d+)?", memory)) | allowed
 
 
@@ -57,6 +63,21 @@ def test_assisted_prompt_still_carries_the_table() -> None:
     mem = DesignMemory(AGENTS[6].knob_names)
     text = build_messages(AGENTS[6], HIGHER, REQ, mem, LoopOptions(compact=True))[1]["content"]
     assert "Python options:" in text
+
+
+def test_the_crossover_order_puts_a_bracket_side_by_side() -> None:
+    plant, req = parse_plant("5/(s+2)"), Requirements(60, 1.0, 1.2)
+    perf = {w: evaluate(plant, loop_shaping(plant, w, 3.0)) for w in (1.0, 16.0, 2.0, 8.0)}
+    tried = [Attempt([w, 3.0], p, assess(p, req)) for w, p in perf.items()]
+    assert crossover_order(tried, req) == "By omega_L: 1 slow, 2 slow, 8 fast, 16 fast"
+    broken = [Attempt([0.0, 3.0], error="omega_L = 0 is below its bound"), *tried[:1]]
+    assert crossover_order(broken, req) is None and crossover_order([], req) is None
+    mem = DesignMemory(AGENTS[1].knob_names)
+    for a in tried:
+        mem.add(a)
+    assisted = build_messages(AGENTS[1], plant, req, mem, LoopOptions(compact=True))[1]["content"]
+    paper = build_messages(AGENTS[1], plant, req, mem, LoopOptions(compact=True, protocol="paper"))[1]["content"]
+    assert "By omega_L" not in assisted and paper.count("By omega_L: ") == 1
 
 
 def test_poles_line_and_paper_memory_line() -> None:
