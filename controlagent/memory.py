@@ -77,12 +77,13 @@ def paper_attempt(i: int, a: Attempt, req: Requirements, stable_plant: bool) -> 
     knobs = "[" + ", ".join(_two(v) for v in a.parameter) + "]"
     if a.performance is None:
         return f"#{i} {knobs} rejected: {a.error}"
-    p = a.performance
-    if not p.stable or p.settling_time is None or not math.isfinite(p.settling_time):
+    side = _side(a, req)
+    if side == "unstable":
         return f"#{i} {knobs} unstable"
+    p = a.performance
     pm = "inf" if math.isinf(p.phase_margin) else _two(p.phase_margin)
     short = " short" if p.phase_margin < req.phase_margin_min else ""
-    return f"#{i} {knobs} PM {pm} deg{short}, Ts {_two(p.settling_time)} s {_side(a, req)}"
+    return f"#{i} {knobs} PM {pm} deg{short}, Ts {_two(p.settling_time)} s {side}"
 
 
 def _side(a: Attempt, req: Requirements) -> str:
