@@ -95,6 +95,28 @@ def _side(a: Attempt, req: Requirements) -> str:
     return "slow" if ts > req.settling_time_max else "fast" if ts < req.settling_time_min else "ok"
 
 
+def direction(settling_time: float | None, req: Requirements, plant_stable: bool) -> int:
+    """Which way ``omega_L`` must move for the settling time: +1 up, -1 down, 0 not at all.
+
+    An unstable loop (no finite settling time) counts as too fast around a stable plant
+    and too slow around an unstable one (its crossover must climb above the unstable pole).
+
+    >>> req = Requirements(60, 1.0, 3.0)
+    >>> direction(5.0, req, True), direction(2.0, req, True), direction(None, req, True), direction(None, req, False)
+    (1, 0, -1, 1)
+    """
+    if settling_time is None or not math.isfinite(settling_time):
+        return -1 if plant_stable else 1
+    return 1 if settling_time > req.settling_time_max else (-1 if settling_time < req.settling_time_min else 0)
+
+
+def crossover_moves(attempts: Sequence[Attempt], req: Requirements, plant_stable: bool) -> list[tuple[float, int]]:
+    """Each measured design's crossover and the move its settling time calls for (:func:`direction`)."""
+    return [(a.parameter[0], direction(a.performance.settling_time if a.performance.stable else None,
+                                       req, plant_stable))
+            for a in attempts if a.performance is not None and a.parameter]
+
+
 def crossover_order(attempts: Sequence[Attempt], req: Requirements) -> str | None:
     """The measured designs' crossovers in increasing order, each with its verdict.
 

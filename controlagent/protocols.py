@@ -34,16 +34,17 @@ class Protocol:
     reference_methods: tuple[str, ...]
     #: Whether the paper's reference numbers (GPT-4o & co.) apply to its runs.
     paper_rows: bool
-    #: Whether an answer whose written arithmetic is wrong is asked again (the model works the knobs out).
-    checks_arithmetic: bool
+    #: Whether an answer whose written steps fail a check (wrong arithmetic, a bracket the memory
+    #: contradicts, a knob outside its bound) is asked again: there the model works the knobs out.
+    checks_steps: bool
 
 
 PAPER = Protocol("paper", prompt_folder="paper/", shows_table=False, adapter_key="paper_adapter",
                  teacher="stepwise", reference_methods=("expert", "stepwise", "hand-rule", "pidtune"), paper_rows=True,
-                 checks_arithmetic=True)
+                 checks_steps=True)
 ASSISTED = Protocol("assisted", prompt_folder=None, shows_table=True, adapter_key="default_adapter",
                     teacher="expert", reference_methods=("expert", "pidtune"), paper_rows=False,
-                    checks_arithmetic=False)
+                    checks_steps=False)
 
 #: Every protocol by name, ``paper`` first.
 BY_NAME: dict[str, Protocol] = {p.name: p for p in (PAPER, ASSISTED)}

@@ -16,9 +16,10 @@ import sys
 from collections import Counter
 from dataclasses import dataclass
 from pathlib import Path
-from typing import TYPE_CHECKING, Any, Iterable, Iterator, Sequence, TextIO
+from typing import TYPE_CHECKING, Any, Callable, Iterable, Iterator, Sequence, TextIO
 
 from controlagent.arithmetic import slips
+from controlagent.brackets import false_brackets
 from controlagent.errors import ControlAgentError
 from controlagent.protocols import DEFAULT, get as get_protocol
 from controlagent.trace import read_trace
@@ -244,6 +245,38 @@ def _design_text(parsed: Any) -> str:
     return parsed.get("design", "") if isinstance(parsed, dict) else ""
 
 
+def _move_reader(task: dict[str, Any] | None) -> Callable[[dict[str, Any]], tuple[float, int] | None]:
+    """A function giving a traced iteration's crossover and the move its settling time called
+    for (:func:`controlagent.memory.direction`), or None when it measured nothing."""
+    from controlagent.memory import direction
+    from controlagent.plant import Plant
+    from controlagent.requirements import Requirements
+
+    try:
+        plant = task["plant"]  # type: ignore[index]
+        stable = Plant.from_coeffs(plant["num"], plant["den"], plant.get("delay") or 0.0).is_stable
+        req = Requirements.from_dict(task["requirements"])  # type: ignore[index]
+    except (ControlAgentError, ArithmeticError, ValueError, TypeError, KeyError):
+        return lambda r: None
+
+    def move(r: dict[str, Any]) -> tuple[float, int] | None:
+        m, knobs = r.get("metrics"), r.get("parameter")
+        if not isinstance(m, dict) or not isinstance(knobs, list) or not knobs or \
+                not isinstance(knobs[0], (int, float)):
+            return None
+        ts = m.get("settling_time") if m.get("stable") is True else None
+        return float(knobs[0]), direction(ts if isinstance(ts, (int, float)) else None, req, stable)
+
+    return move
+
+
+def refused_target(r: dict[str, Any], moves: Sequence[tuple[float, int]]) -> bool:
+    """Whether a traced answer is no training target: Python could not measure it, a step it
+    wrote has a wrong result, or it names a bracket that the earlier designs (``moves``) contradict."""
+    design = _design_text(r.get("parsed"))
+    return bool(r.get("error")) or bool(slips(design)) or bool(false_brackets(design, moves))
+
+
 def trajectory_from_trace(path: Path) -> Trajectory | None:
     """One trace file as a trajectory; None when it is unfinished."""
     records = list(read_trace(path))
@@ -254,13 +287,18 @@ def trajectory_from_trace(path: Path) -> Trajectory | None:
     task = _task_key(_task_record(records), path)
     out = []
     iterations = [r for r in records if r["kind"] == "iteration"]
+    read_move = _move_reader(_task_record(records))
+    moves: list[tuple[float, int]] = []  # the designs measured before the current one
     for r in iterations:
+        earlier = list(moves)
+        if (move := read_move(r)) is not None:
+            moves.append(move)
         if not isinstance(r.get("raw_answer"), str) or not r["raw_answer"]:
             continue
         if r.get("teach") is False:
             continue  # a teacher's deliberate bad start: its prompt-answer pair is not a target
-        if slips(_design_text(r.get("parsed"))):
-            continue  # a step with a wrong result (the loop measured it anyway): not a target
+        if refused_target(r, earlier):
+            continue  # a wrong step, a false bracket or an unmeasured answer: not a target
         msgs = [{"role": m["role"], "content": m["content"]} for m in r["messages"]]
         out.append(Example(msgs, r["raw_answer"], task, int(r.get("agent") or 0), int(r.get("iteration") or 0),
                            str(path)))

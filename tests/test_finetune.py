@@ -101,6 +101,30 @@ def test_an_answer_with_a_wrong_written_step_is_not_a_target(tmp_path: Path) -> 
     assert [json.loads(e.answer)["design"] for e in t.examples] == ["slow: 2*0.45 = 0.9"]
 
 
+def test_a_false_bracket_or_an_unmeasured_answer_is_not_a_target(tmp_path: Path) -> None:
+    from controlagent.finetune.data import trajectory_from_trace
+    from controlagent.trace import TraceWriter
+
+    chat = [{"role": "user", "content": "Plant: G(s) = 19.95/(s + 0.3897)"}]
+    steps = [("start", [0.5, 3.0], {"stable": True, "settling_time": 27.0}, None),  # slow
+             ("slow: 2*0.5 = 1", [1.0, 3.0], {"stable": True, "settling_time": 6.4}, None),  # slow again
+             ("between 0.5 and 1: 0.5+1 = 1.5; /2 = 0.75", [0.75, 3.0], {"stable": True, "settling_time": 12.0}, None),
+             ("slow: 2*1 = 2; beta_b 2*3 = 600", [2.0, 600.0], None, "beta_b = 600 is above its bound <= 100"),
+             ("slow: 2*1.5 = 3", [3.0, 3.0], {"stable": True, "settling_time": 3.0}, None)]
+    with TraceWriter(tmp_path / "t.jsonl") as tw:
+        tw.write("task", task="t", type="x", id=0, plant={"num": [19.95], "den": [1, 0.3897], "delay": 0.0},
+                 requirements={"phase_margin_min": 71.54, "settling_time_min": 0.005, "settling_time_max": 3.726,
+                               "steadystate_error_max": 1e-4})
+        for k, (design, knobs, metrics, error) in enumerate(steps, 1):
+            answer = {"design": design, "parameter": knobs}
+            tw.write("iteration", task="t", agent=1, iteration=k, messages=chat, raw_answer=json.dumps(answer),
+                     parsed=answer, parameter=knobs, metrics=metrics, error=error)
+        tw.write("final", task="t", success=True)
+    t = trajectory_from_trace(tmp_path / "t.jsonl")
+    assert t is not None and t.iterations == 5
+    assert [json.loads(e.answer)["design"] for e in t.examples] == ["start", "slow: 2*0.5 = 1", "slow: 2*1.5 = 3"]
+
+
 def test_teacher_traces_become_a_dataset(tmp_path: Path) -> None:
     pytest.importorskip("datasets")
     from controlagent.finetune.data import build_dataset

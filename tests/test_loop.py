@@ -177,6 +177,22 @@ def test_a_wrong_written_step_is_resampled_in_the_paper_protocol_only(tmp_path):
     assert right.resamples == 0 and right.success
 
 
+def test_a_knob_out_of_bounds_or_a_false_bracket_is_resampled_in_the_paper_protocol_only(tmp_path):
+    answers = [ans(0.5, 3.16), ans(1.0, 3.16), ans(0.75, 3.16, design="between 0.5 and 1: 0.5+1 = 1.5; /2 = 0.75"),
+               ans(3.0, 300.0, design="slow: 2*1.5 = 3"), ans(3.0, 3.16, design="slow: 2*1.5 = 3")]
+    path = tmp_path / "trace.jsonl"
+    with TraceWriter(path) as tw:  # 0.5 and 1 are both slow: no bracket; beta_b 300 is above its bound
+        result = run_design(DEMO, REQ, Sampling(answers), options=LoopOptions(protocol="paper"), trace=tw, task="t")
+    assert result.success and result.iterations == 3 and result.resamples == 2
+    assert [a.parameter for a in result.attempts] == [[0.5, 3.16], [1.0, 3.16], [3.0, 3.16]]
+    recs = [r for r in read_trace(path) if r["kind"] == "resample"]
+    assert recs[0]["brackets"] == ["between 0.5 and 1"] and recs[0]["bounds"] == []
+    assert recs[1]["bounds"] == ["beta_b = 300 is above its bound <= 100"] and recs[1]["brackets"] == []
+    assisted = run_design(DEMO, REQ, Sampling(answers), options=LoopOptions(protocol="assisted"))
+    assert assisted.resamples == 0 and assisted.attempts[2].parameter == [0.75, 3.16]
+    assert "above its bound" in assisted.attempts[3].error  # measured as written: an iteration spent
+
+
 def test_resampling_gives_up_after_its_limit_and_rules_are_never_resampled():
     stuck = Sampling([ans(0.5, 3.16)] * 4 + [ans(3.0, 3.16)])
     result = run_design(DEMO, REQ, stuck)

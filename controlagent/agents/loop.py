@@ -22,9 +22,10 @@ from controlagent.agents.table import Candidate, design_table, render_table
 from controlagent import protocols
 from controlagent.analysis import evaluate
 from controlagent.arithmetic import slips
+from controlagent.brackets import false_brackets
 from controlagent.errors import ControlAgentError
 from controlagent.loopshape import Controller, loop_shaping
-from controlagent.memory import Attempt, DesignMemory, best_attempt, number, round_to
+from controlagent.memory import Attempt, DesignMemory, best_attempt, crossover_moves, number, round_to
 from controlagent.plant import Plant
 from controlagent.protocols import check_protocol
 from controlagent.requirements import Requirements, assess
@@ -193,6 +194,20 @@ COEFFICIENT_SCHEMA: dict[str, Any] = {
 }
 
 
+def knob_values(parsed: Any, spec: AgentSpec) -> list[float] | None:
+    """An answer's ``parameter`` as floats, or None unless it holds one finite number per knob."""
+    values = parsed.get("parameter") if isinstance(parsed, dict) else None
+    if not isinstance(values, list) or len(values) != len(spec.knobs) or not all(
+            isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v) for v in values):
+        return None
+    return [float(v) for v in values]
+
+
+def out_of_bounds(values: Sequence[float], spec: AgentSpec) -> list[str]:
+    """A sentence for each knob outside its bound (``beta_b = 480 is above its bound <= 100``)."""
+    return [p for p in (k.check(v) for k, v in zip(spec.knobs, values)) if p]
+
+
 def realise(answer: Answer, spec: AgentSpec, plant: Plant, req: Requirements, python_agent: bool = True) -> Attempt:
     """Turn an answer into a measured attempt; every defect becomes ``Attempt.error``."""
     parsed = answer.parsed
@@ -202,13 +217,11 @@ def realise(answer: Answer, spec: AgentSpec, plant: Plant, req: Requirements, py
         return Attempt([], design=design, error=f"the answer was not usable JSON ({answer.error or 'no object'})")
     try:
         if python_agent:
-            values = parsed.get("parameter")
-            if not isinstance(values, list) or len(values) != len(spec.knobs) or not all(
-                    isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v) for v in values):
+            values = knob_values(parsed, spec)
+            if values is None:
                 return Attempt([], design=design,
                                error=f"'parameter' must hold {len(spec.knobs)} numbers: {', '.join(spec.knob_names)}")
-            values = [float(v) for v in values]
-            problems = [p for p in (k.check(v) for k, v in zip(spec.knobs, values)) if p]
+            problems = out_of_bounds(values, spec)
             if problems:
                 return Attempt(values, design=design, error="; ".join(problems))
             controller = loop_shaping(plant, *values)
@@ -221,7 +234,7 @@ def realise(answer: Answer, spec: AgentSpec, plant: Plant, req: Requirements, py
     return Attempt(values, perf, assess(perf, req), controller, design)
 
 
-#: Extra model calls per iteration while the answer repeats a measured design or slips (:func:`rejection`).
+#: Extra model calls per iteration while the answer repeats a measured design or is refused (:func:`rejection`).
 MAX_RESAMPLES = 2
 #: The sampling temperature of such a call (at least): a repeat at T = 0.2 tends to repeat again.
 RESAMPLE_TEMPERATURE = 0.8
@@ -250,23 +263,36 @@ def repeats(parsed: Any, attempts: Sequence[Attempt]) -> int | None:
     return None
 
 
-def rejection(parsed: Any, attempts: Sequence[Attempt], arithmetic: bool) -> dict[str, Any] | None:
+def rejection(parsed: Any, context: DesignContext, steps: bool) -> dict[str, Any] | None:
     """Why an answer is asked again rather than measured, or None to measure it.
 
-    ``{"repeats": line}`` when it repeats a measured design; with ``arithmetic`` (the
-    paper protocol, where the model works the knobs out), ``{"slips": [...]}`` when a
-    step written in its ``design`` has a wrong result (:func:`controlagent.arithmetic.slips`).
+    ``{"repeats": line}`` when it repeats a measured design. With ``steps`` (the paper
+    protocol, where the model works the knobs out) also, each key only when non-empty:
 
-    >>> rejection({"design": "slow: 2*0.4 = 0.9", "parameter": [0.9, 3]}, [], True)
-    {'slips': ['2*0.4 = 0.9']}
-    >>> rejection({"design": "slow: 2*0.4 = 0.9", "parameter": [0.9, 3]}, [], False) is None
+    * ``slips``: steps written in its ``design`` with a wrong result (:func:`controlagent.arithmetic.slips`);
+    * ``brackets``: a ``between a and b`` the measured designs contradict (:func:`controlagent.brackets.false_brackets`);
+    * ``bounds``: knobs outside their bounds, which Python could not measure.
+
+    >>> from controlagent.plant import parse_plant
+    >>> g = parse_plant("5/(s+2)")
+    >>> context = DesignContext(AGENTS[1], g, Requirements(60, 0.5, 3.0), ())
+    >>> rejection({"design": "slow: 2*0.4 = 0.9", "parameter": [0.9, 300]}, context, True)
+    {'slips': ['2*0.4 = 0.9'], 'bounds': ['beta_b = 300 is above its bound <= 100']}
+    >>> rejection({"design": "slow: 2*0.4 = 0.9", "parameter": [0.9, 300]}, context, False) is None
     True
     """
-    line = repeats(parsed, attempts)
+    line = repeats(parsed, context.attempts)
     if line is not None:
         return {"repeats": line}
-    wrong = slips(parsed.get("design")) if arithmetic and isinstance(parsed, dict) else []
-    return {"slips": wrong} if wrong else None
+    if not steps or not isinstance(parsed, dict):
+        return None
+    design = parsed.get("design")
+    moves = crossover_moves(context.attempts, context.requirements, context.plant.is_stable)
+    values = knob_values(parsed, context.spec)
+    why = {"slips": slips(design), "brackets": false_brackets(design, moves),
+           "bounds": out_of_bounds(values, context.spec) if values is not None else []}
+    why = {k: v for k, v in why.items() if v}
+    return why or None
 
 
 def resample_options(options: LoopOptions, n: int) -> LoopOptions:
@@ -314,7 +340,7 @@ def _run_design(plant: Plant, req: Requirements, proposer: Proposer, spec: Agent
     schema = spec.schema() if options.python_agent else COEFFICIENT_SCHEMA
     start = time.perf_counter()
     ptok = ctok = resamples = 0
-    arithmetic = protocols.get(options.protocol).checks_arithmetic
+    steps = protocols.get(options.protocol).checks_steps
     for k in range(1, budget + 1):
         table = current_table(spec, plant, req, memory, options)
         messages = build_messages(spec, plant, req, memory, options, table)
@@ -323,12 +349,13 @@ def _run_design(plant: Plant, req: Requirements, proposer: Proposer, spec: Agent
         ptok += answer.prompt_tokens
         ctok += answer.completion_tokens
         for n in range(1, MAX_RESAMPLES + 1 if getattr(proposer, "samples", False) else 1):
-            why = rejection(answer.parsed, memory.attempts, arithmetic) if options.python_agent else None
+            why = rejection(answer.parsed, context, steps) if options.python_agent else None
             if why is None:
                 break
             if trace is not None:
                 trace.write("resample", task=task, iteration=k, repeats=why.get("repeats"),
-                            slips=why.get("slips", []), raw_answer=answer.text,
+                            slips=why.get("slips", []), brackets=why.get("brackets", []),
+                            bounds=why.get("bounds", []), raw_answer=answer.text,
                             tokens={"prompt": answer.prompt_tokens, "completion": answer.completion_tokens})
             resamples += 1
             answer = proposer.propose(messages, schema, context, resample_options(options, n))

@@ -25,12 +25,11 @@ measured memory); they are pure functions of it. See ``docs/protocols.md``.
 
 from __future__ import annotations
 
-import math
 from typing import Any, Sequence
 
 from controlagent.agents.expert import Proposal
 from controlagent.agents.specs import LEAD_AGENTS, OMEGA_L
-from controlagent.memory import number, round_to
+from controlagent.memory import direction, number, round_to
 from controlagent.plant import Plant
 from controlagent.requirements import Requirements
 
@@ -49,10 +48,7 @@ def verdict(perf: Any, req: Requirements, plant: Plant) -> int:
     An unstable loop counts as too fast around a stable plant and too slow around an
     unstable one (its crossover must climb above the unstable pole).
     """
-    ts = perf.settling_time if perf.stable else None
-    if ts is None or not math.isfinite(ts):
-        return -1 if plant.is_stable else 1
-    return 1 if ts > req.settling_time_max else (-1 if ts < req.settling_time_min else 0)
+    return direction(perf.settling_time if perf.stable else None, req, plant.is_stable)
 
 
 def _measured(history: Sequence[Any]) -> list[tuple[list[float], Any]]:
