@@ -86,13 +86,16 @@ def paper_attempt(i: int, a: Attempt, req: Requirements, stable_plant: bool) -> 
     return f"#{i} {knobs} PM {pm} deg{short}, Ts {_two(p.settling_time)} s {side}"
 
 
+_SIDES = {1: "slow", -1: "fast", 0: "ok"}
+
+
 def _side(a: Attempt, req: Requirements) -> str:
     """A measured design's settling-time verdict: ``slow``, ``fast``, ``ok`` or ``unstable``."""
     p = a.performance
     ts = p.settling_time if p is not None and p.stable else None
     if ts is None or not math.isfinite(ts):
         return "unstable"
-    return "slow" if ts > req.settling_time_max else "fast" if ts < req.settling_time_min else "ok"
+    return _SIDES[direction(ts, req, plant_stable=True)]  # finite: the plant's stability plays no part
 
 
 def direction(settling_time: float | None, req: Requirements, plant_stable: bool) -> int:

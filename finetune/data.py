@@ -25,6 +25,8 @@ from controlagent.protocols import DEFAULT, get as get_protocol
 from controlagent.trace import read_trace
 
 if TYPE_CHECKING:
+    from controlagent.plant import Plant
+    from controlagent.requirements import Requirements
     from controleval.tasks import Task
 
 #: The seed of the evaluation task set (``controleval.runner.BUILTIN_SEED``); never trained on.
@@ -209,24 +211,38 @@ def _task_key(record: dict[str, Any] | None, path: Path) -> str:
     return content_key(record["plant"], record["requirements"])[:16]
 
 
+_BAD_RECORD = (ControlAgentError, ArithmeticError, ValueError, TypeError, KeyError)
+
+
+def _task_problem(task: dict[str, Any] | None) -> tuple[Plant, Requirements] | None:
+    """The plant and requirements a trace's task record states, or None when it states no usable pair."""
+    from controlagent.plant import Plant
+    from controlagent.requirements import Requirements
+
+    try:
+        plant = task["plant"]  # type: ignore[index]
+        return (Plant.from_coeffs(plant["num"], plant["den"], plant.get("delay") or 0.0),
+                Requirements.from_dict(task["requirements"]))  # type: ignore[index]
+    except _BAD_RECORD:
+        return None
+
+
 def verified(records: Sequence[dict[str, Any]]) -> bool:
     """Whether the trajectory's final controller meets the task's requirements when Python
     measures it again from the trace's numbers alone (a trace's own ``success`` is not trusted)."""
     from controlagent.analysis import evaluate
     from controlagent.loopshape import Controller
-    from controlagent.plant import Plant
-    from controlagent.requirements import Requirements, assess
+    from controlagent.requirements import assess
 
-    task = _task_record(records)
+    problem = _task_problem(_task_record(records))
     final = next((r for r in reversed(records) if r.get("kind") == "final"), None)
-    if task is None or final is None or not isinstance(final.get("controller"), dict):
+    if problem is None or final is None or not isinstance(final.get("controller"), dict):
         return False
     try:
-        plant, ctrl = task["plant"], final["controller"]
-        g = Plant.from_coeffs(plant["num"], plant["den"], plant.get("delay") or 0.0)
+        ctrl = final["controller"]
         k = Controller.from_coeffs(ctrl["num"], ctrl["den"])
-        return assess(evaluate(g, k), Requirements.from_dict(task["requirements"])).success
-    except (ControlAgentError, ArithmeticError, ValueError, TypeError, KeyError):
+        return assess(evaluate(problem[0], k), problem[1]).success
+    except _BAD_RECORD:
         return False
 
 
@@ -249,15 +265,11 @@ def _move_reader(task: dict[str, Any] | None) -> Callable[[dict[str, Any]], tupl
     """A function giving a traced iteration's crossover and the move its settling time called
     for (:func:`controlagent.memory.direction`), or None when it measured nothing."""
     from controlagent.memory import direction
-    from controlagent.plant import Plant
-    from controlagent.requirements import Requirements
 
-    try:
-        plant = task["plant"]  # type: ignore[index]
-        stable = Plant.from_coeffs(plant["num"], plant["den"], plant.get("delay") or 0.0).is_stable
-        req = Requirements.from_dict(task["requirements"])  # type: ignore[index]
-    except (ControlAgentError, ArithmeticError, ValueError, TypeError, KeyError):
+    problem = _task_problem(task)
+    if problem is None:
         return lambda r: None
+    stable, req = problem[0].is_stable, problem[1]
 
     def move(r: dict[str, Any]) -> tuple[float, int] | None:
         m, knobs = r.get("metrics"), r.get("parameter")
