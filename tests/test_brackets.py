@@ -4,11 +4,20 @@ from hypothesis import given, strategies as st
 
 from controlagent.agents.loop import LoopOptions, run_design
 from controlagent.agents.proposers import RuleProposer
-from controlagent.brackets import false_brackets
+from controlagent.brackets import MATCH_TOLERANCE, false_brackets
 from controlagent.memory import number, round_to
 from controleval.generate import generate
 
-crossovers = st.lists(st.floats(1e-3, 1e3).map(lambda x: round_to(x, 2)), min_size=3, max_size=8, unique=True)
+
+
+def apart(ws: list[float]) -> bool:
+    """No two crossovers within twice the match tolerance: each written end names one design."""
+    ws = sorted(ws)
+    return all(b > a * (1 + 2 * MATCH_TOLERANCE) for a, b in zip(ws, ws[1:]))
+
+
+crossovers = st.lists(st.floats(1e-3, 1e3).map(lambda x: round_to(x, 2)), min_size=3, max_size=8,
+                      unique=True).filter(apart)
 
 
 def monotone(ws: list[float], cut: int) -> list[tuple[float, int]]:
