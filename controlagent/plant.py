@@ -130,6 +130,18 @@ class Plant(Rational):
         return bool(np.all(self.poles.real < 0))
 
     @property
+    def stability(self) -> str:
+        """``stable`` (every pole left of the axis), ``marginal`` (some on it, none right) or ``unstable``.
+
+        >>> parse_plant("1/(s*(s+1))").stability, parse_plant("1/(s-2)").stability
+        ('marginal', 'unstable')
+        """
+        if self.is_stable:
+            return "stable"
+        tol = 1e-9 * max(1.0, *(abs(p) for p in self.poles))
+        return "unstable" if any(p.real > tol for p in self.poles) else "marginal"
+
+    @property
     def agent(self) -> int:
         """The task-specific agent (1-6) for this plant (see ``docs/design-loop.md``)."""
         return classify(self)

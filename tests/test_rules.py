@@ -5,7 +5,9 @@ from __future__ import annotations
 import json
 import re
 
+import numpy as np
 import pytest
+from hypothesis import given, strategies as st
 
 from controlagent.agents.loop import Answer, LoopOptions, build_messages, poles_line, run_design
 from controlagent.agents.proposers import RuleProposer
@@ -15,7 +17,7 @@ from controlagent.analysis import evaluate
 from controlagent.errors import ControlAgentError
 from controlagent.loopshape import loop_shaping
 from controlagent.memory import Attempt, DesignMemory, crossover_order, paper_attempt
-from controlagent.plant import parse_plant
+from controlagent.plant import Plant, parse_plant
 from controlagent.requirements import Requirements, assess
 from controleval.methods import RunConfig
 from controleval.runner import load_task_set, read_manifest, read_results, run
@@ -86,6 +88,13 @@ def test_poles_line_and_paper_memory_line() -> None:
     assert paper_attempt(3, Attempt([9.2, 3, 6]), REQ, True).startswith("#3 [9.2, 3, 6] rejected")
 
 
+@given(st.lists(st.sampled_from([-3.0, -0.5, 0.0, 0.5, 2.0]), min_size=1, max_size=4))
+def test_a_plant_is_stable_marginal_or_unstable_by_its_rightmost_pole(poles) -> None:
+    plant = Plant((1.0,), tuple(float(c) for c in np.poly(poles)))
+    expected = "unstable" if max(poles) > 0 else "marginal" if max(poles) == 0 else "stable"
+    assert plant.stability == expected and (expected == "stable") == plant.is_stable
+
+
 def test_stepwise_moves_double_halve_bracket_and_show_their_arithmetic() -> None:
     plant = parse_plant("5/(s+2)")
     req = Requirements(60, 0.5, 3.5)
@@ -107,6 +116,21 @@ def test_stepwise_backs_a_stable_plant_off_to_pure_integral_after_two_unstable_d
     result = run_design(plant, Requirements(45, 1, 56.9), Scripted(), options=LoopOptions(protocol="paper", compact=True))
     assert result.success
     assert any(a.design.startswith("unstable twice: pure integral") for a in result.attempts)
+
+
+def test_stepwise_buys_phase_above_an_unstable_pole_once_the_pi_shape_is_spent() -> None:
+    # a first-order unstable plant with a PM bound near 90 deg: the old teacher kept
+    # [240, 48] forever at PM 87.4; the shape doubles to its bound, then the crossover climbs
+    plant, req = parse_plant("14.5681/(s - 5.83976)"), Requirements(88.557, 0.00015, 0.236)
+    result = run_design(plant, req, Scripted(), options=LoopOptions(protocol="paper", compact=True))
+    designs = [a.design for a in result.attempts]
+    assert result.success and "keep" not in designs
+    assert any(d.startswith("PM short: beta_b 2*48 = 96") for d in designs)
+    assert result.attempts[-1].parameter[1] <= AGENTS[result.agent].knobs[1].high
+    shape_spent = stepwise(result.agent, plant, req, [Attempt([240.0, 96.0], evaluate(plant, loop_shaping(plant, 240.0, 96.0)))])
+    assert shape_spent.design == "PM short: 2*240 = 480" and shape_spent.parameter == [480.0, 96.0]
+    around_stable = run_design(HIGHER, REQ, Scripted(), options=LoopOptions(protocol="paper", compact=True))
+    assert not any(a.design.startswith("PM short: 2*") for a in around_stable.attempts)  # never raised for phase
 
 
 def test_rule_methods_run_in_the_paper_protocol_and_record_it(tmp_path) -> None:

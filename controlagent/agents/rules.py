@@ -4,7 +4,8 @@
   of steps a 135M model can learn digit by digit, each written out in its ``design``
   text before the knobs: a first crossover ``12/Ts_max`` (``Ts_max`` to one digit), then doubling or halving
   ``omega_L`` until a slow and a fast design bracket the window, then the middle of the
-  bracket; a short phase margin doubles the lead (then the PI shape); a stable plant
+  bracket; a short phase margin doubles the lead (then the PI shape, then moves
+  ``omega_L``: down around a stable plant, up around an unstable one); a stable plant
   that went unstable twice gets pure integral action. Numbers carry two significant
   digits.
 * :func:`hand_rule` is the floor a model must clear: ``omega_L = 4/Ts`` for a settling
@@ -28,7 +29,7 @@ from __future__ import annotations
 from typing import Any, Sequence
 
 from controlagent.agents.expert import Proposal
-from controlagent.agents.specs import LEAD_AGENTS, OMEGA_L
+from controlagent.agents.specs import BETA_B, LEAD_AGENTS, OMEGA_L
 from controlagent.memory import direction, number, round_to
 from controlagent.plant import Plant
 from controlagent.requirements import Requirements
@@ -154,13 +155,16 @@ def stepwise(agent: int, plant: Plant, req: Requirements, history: Sequence[Any]
         if lead and knobs[2] < LEAD_DOUBLE_UP_TO:
             knobs[2] = round_to(2 * knobs[2], 2)
             steps.append(f"PM short: beta_l 2*{number(pts[-1][0][2])} = {number(knobs[2])}")
-        elif 0 < knobs[1] < BETA_B_DOUBLE_UP_TO:
+        elif 0 < knobs[1] < BETA_B_DOUBLE_UP_TO or (plant.stability == "unstable" and 0 < 2 * knobs[1] <= BETA_B.high):
             knobs[1] = round_to(2 * knobs[1], 2)
             steps.append(f"PM short: beta_b 2*{number(pts[-1][0][1])} = {number(knobs[1])}")
         elif plant.is_stable and move == 0:
             w = round_to(BACK_OFF * knobs[0], 2)
             steps.append(f"PM short: 0.7*{number(knobs[0])} = {number(w)}")
             knobs[0] = w
+        elif plant.stability == "unstable" and move == 0:  # phase climbs above an unstable pole
+            knobs[0], step = _capped(round_to(2 * knobs[0], 2), f"2*{number(knobs[0])}")
+            steps.append(f"PM short: {step}")
     if move != 0:
         why = ("unstable" if not perf.stable else "slow" if move > 0 else "fast")
         knobs[0], text = _bandwidth(knobs[0], move, plant, req, pts, why)
