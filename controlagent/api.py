@@ -242,7 +242,7 @@ def design(
     'TransferFunction'
     """
     from controlagent.llm.base import check_sampling
-    from controlagent.outputs import prepare_dir
+    from controlagent.outputs import prepare_dir, remove_if_empty
     from controlagent.agents.proposers import proposer_kind
     from controlagent.session import cached_agent, default_protocol
 
@@ -261,10 +261,16 @@ def design(
     if max_iter is not None and (isinstance(max_iter, bool) or not isinstance(max_iter, int) or max_iter < 1):
         raise ControlAgentError(f"max_iter must be a positive integer, got {max_iter!r}")
     check_sampling(temperature=temperature, seed=seed)
+    created = out is not None and not (Path(out).exists() or Path(out).is_symlink())
     if out is not None:
         prepare_dir(out, "--out directory")
-    agent = cached_agent(backend, protocol, progress, model=model, adapter=adapter, base_url=base_url,
-                         api_key_env=api_key_env, n_threads=n_threads)
+    try:
+        agent = cached_agent(backend, protocol, progress, model=model, adapter=adapter, base_url=base_url,
+                             api_key_env=api_key_env, n_threads=n_threads)
+    except BaseException:
+        if created:
+            remove_if_empty(out)  # a model that never loaded leaves no empty folder behind
+        raise
     return agent.design(plant, pm=pm, ts=ts, sse=sse, gm=gm, overshoot=overshoot, max_iter=max_iter, out=out,
                         progress=progress, delay=delay, seed=seed, temperature=temperature, compact=compact,
                         route=route, trust_router=trust_router)

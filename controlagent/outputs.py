@@ -77,6 +77,14 @@ def prepare_dir(path: str | os.PathLike[str], what: str = "output directory") ->
     return out
 
 
+def remove_if_empty(path: str | os.PathLike[str]) -> None:
+    """Remove the folder ``path`` when nothing was written into it (a command that failed early)."""
+    try:
+        Path(path).rmdir()  # refuses a folder that holds anything
+    except OSError:
+        pass
+
+
 def _temporary(path: Path) -> tuple[int, Path]:
     """A new temporary file beside ``path`` (created exclusively, never through a link)."""
     check_out_file(path)

@@ -444,9 +444,11 @@ def test_registry_file_outside_the_cache_is_refused_and_nothing_is_deleted(
     user = isolated_home / "home" / "models.toml"
     user.parent.mkdir(parents=True, exist_ok=True)
     user.write_text(chunk_entry(file.replace("VICTIM", str(victim) if file == "VICTIM" else "victim.txt")))
-    text = clean(runner.invoke(app, command))
+    out = isolated_home / "design-out"
+    text = clean(runner.invoke(app, command + (["--out", str(out)] if command[0] == "design" else [])))
     assert "evil" in one_error_line(text) and "file" in one_error_line(text)
     assert victim.read_text() == "precious\n"
+    assert not out.exists()  # a design whose model never loaded leaves no empty folder behind
 
 
 def test_cache_entry_that_is_a_symlink_out_of_the_cache_is_never_deleted(isolated_home: Path) -> None:
