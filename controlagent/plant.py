@@ -138,8 +138,9 @@ class Plant(Rational):
         """
         if self.is_stable:
             return "stable"
-        tol = 1e-9 * max(1.0, *(abs(p) for p in self.poles))
-        return "unstable" if any(p.real > tol for p in self.poles) else "marginal"
+        poles = self.poles
+        tol = 1e-9 * max(1.0, *(abs(p) for p in poles))
+        return "unstable" if any(p.real > tol for p in poles) else "marginal"
 
     @property
     def agent(self) -> int:

@@ -9,7 +9,6 @@ from controlagent.memory import number, round_to
 from controleval.generate import generate
 
 
-
 def apart(ws: list[float]) -> bool:
     """No two crossovers within twice the match tolerance: each written end names one design."""
     ws = sorted(ws)

@@ -152,17 +152,18 @@ def stepwise(agent: int, plant: Plant, req: Requirements, history: Sequence[Any]
         return Proposal("unstable twice: pure integral, " + ("beta_b 0, beta_l 1" if lead else "beta_b 0"), knobs)
     move = verdict(perf, req, plant)
     if perf.stable and perf.phase_margin < req.phase_margin_min:
+        rhp = plant.stability == "unstable"  # above an unstable pole the phase climbs with frequency
         if lead and knobs[2] < LEAD_DOUBLE_UP_TO:
             knobs[2] = round_to(2 * knobs[2], 2)
             steps.append(f"PM short: beta_l 2*{number(pts[-1][0][2])} = {number(knobs[2])}")
-        elif 0 < knobs[1] < BETA_B_DOUBLE_UP_TO or (plant.stability == "unstable" and 0 < 2 * knobs[1] <= BETA_B.high):
+        elif 0 < knobs[1] < BETA_B_DOUBLE_UP_TO or (rhp and 0 < 2 * knobs[1] <= BETA_B.high):
             knobs[1] = round_to(2 * knobs[1], 2)
             steps.append(f"PM short: beta_b 2*{number(pts[-1][0][1])} = {number(knobs[1])}")
         elif plant.is_stable and move == 0:
             w = round_to(BACK_OFF * knobs[0], 2)
             steps.append(f"PM short: 0.7*{number(knobs[0])} = {number(w)}")
             knobs[0] = w
-        elif plant.stability == "unstable" and move == 0:  # phase climbs above an unstable pole
+        elif rhp and move == 0:
             knobs[0], step = _capped(round_to(2 * knobs[0], 2), f"2*{number(knobs[0])}")
             steps.append(f"PM short: {step}")
     if move != 0:
