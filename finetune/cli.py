@@ -122,6 +122,9 @@ def data_command(
     seed: int = typer.Option(0, "--seed", help="Seed of the by-task split."),
     keep: str = typer.Option("shortest", "--keep", help="shortest: per task (and kind of start) only the "
                              "trajectories of the fewest iterations; all: every verified one."),
+    balance: Optional[int] = typer.Option(None, "--balance", help="At most N training examples of each kind of "
+                                          "move (the steps' labels: slow, between, PM short beta_b, ...), so "
+                                          "rare moves are not drowned."),
 ) -> None:
     """Build the chat-format SFT dataset from verified design traces of any agent.
 
@@ -129,7 +132,8 @@ def data_command(
     """
     from controlagent.finetune.data import build_dataset
 
-    stats = build_dataset(runs, out, include_failed=include_failed, validation=validation, seed=seed, keep=keep)
+    stats = build_dataset(runs, out, include_failed=include_failed, validation=validation, seed=seed, keep=keep,
+                          balance=balance)
     typer.echo(json.dumps({k: stats[k] for k in ("train", "validation")}, indent=2))
 
 

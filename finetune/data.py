@@ -12,16 +12,20 @@ from __future__ import annotations
 import hashlib
 import json
 import random
+import re
 import sys
 from collections import Counter
 from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, Callable, Iterable, Iterator, Sequence, TextIO
 
+from controlagent.agents.rules import STEP_CONSTANTS, STEP_WORDS
+from controlagent.agents.specs import AGENTS
 from controlagent.arithmetic import slips
 from controlagent.brackets import false_brackets
 from controlagent.errors import ControlAgentError
 from controlagent.protocols import DEFAULT, get as get_protocol
+from controlagent.steps import step_defects
 from controlagent.trace import read_trace
 
 if TYPE_CHECKING:
@@ -282,11 +286,24 @@ def _move_reader(task: dict[str, Any] | None) -> Callable[[dict[str, Any]], tupl
     return move
 
 
-def refused_target(r: dict[str, Any], moves: Sequence[tuple[float, int]]) -> bool:
+def refused_target(r: dict[str, Any], moves: Sequence[tuple[float, int]],
+                   last: Sequence[float] | None = None) -> bool:
     """Whether a traced answer is no training target: Python could not measure it, a step it
-    wrote has a wrong result, or it names a bracket that the earlier designs (``moves``) contradict."""
+    wrote has a wrong result, it names a bracket that the earlier designs (``moves``) contradict,
+    or its steps do not give its knobs (``last``: the knobs measured before) or use a number
+    from nowhere (:func:`controlagent.steps.step_defects`)."""
     design = _design_text(r.get("parsed"))
-    return bool(r.get("error")) or bool(slips(design)) or bool(false_brackets(design, moves))
+    if r.get("error") or slips(design) or false_brackets(design, moves):
+        return True
+    knobs, messages = r.get("parameter"), r.get("messages")
+    agent = AGENTS.get(r.get("agent")) if isinstance(r.get("agent"), int) else None
+    if agent is None or not isinstance(knobs, list) or len(knobs) != len(agent.knob_names) or \
+            not all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in knobs):
+        return False
+    prompt = messages[-1].get("content", "") if isinstance(messages, list) and messages and \
+        isinstance(messages[-1], dict) else ""
+    return bool(step_defects(design, knobs, last, prompt if isinstance(prompt, str) else "",
+                             agent.knob_names, STEP_WORDS, STEP_CONSTANTS))
 
 
 def trajectory_from_trace(path: Path) -> Trajectory | None:
@@ -301,15 +318,18 @@ def trajectory_from_trace(path: Path) -> Trajectory | None:
     iterations = [r for r in records if r["kind"] == "iteration"]
     read_move = _move_reader(_task_record(records))
     moves: list[tuple[float, int]] = []  # the designs measured before the current one
+    last: list[float] | None = None  # the knobs of the design measured last
     for r in iterations:
-        earlier = list(moves)
+        earlier, before = list(moves), last
         if (move := read_move(r)) is not None:
             moves.append(move)
+        if isinstance(r.get("metrics"), dict) and isinstance(r.get("parameter"), list):
+            last = r["parameter"]
         if not isinstance(r.get("raw_answer"), str) or not r["raw_answer"]:
             continue
         if r.get("teach") is False:
             continue  # a teacher's deliberate bad start: its prompt-answer pair is not a target
-        if refused_target(r, earlier):
+        if refused_target(r, earlier, before):
             continue  # a wrong step, a false bracket or an unmeasured answer: not a target
         msgs = [{"role": m["role"], "content": m["content"]} for m in r["messages"]]
         out.append(Example(msgs, r["raw_answer"], task, int(r.get("agent") or 0), int(r.get("iteration") or 0),
@@ -382,6 +402,48 @@ def dedupe(examples: Iterable[Example]) -> list[Example]:
     return out
 
 
+_KNOBS_NAMED = re.compile(r"\b(beta_b|beta_l)\b")
+_LABEL_NUMBERS = re.compile(r"\s*\d.*$")
+
+
+def move_kind(answer: str) -> str:
+    """The kind of move an answer's steps make, from their labels: ``slow``, ``between``,
+    ``PM short beta_b + slow``, ``unstable twice pure integral``; ``other`` for prose.
+
+    >>> move_kind('{"design": "PM short: beta_b 2*24 = 48; slow: 2*120 = 240", "parameter": [240, 48]}')
+    'PM short beta_b + slow'
+    >>> move_kind('{"design": "PM short: 2*240 = 480", "parameter": [480, 96]}')
+    'PM short omega_L'
+    """
+    try:
+        design = _design_text(json.loads(answer))
+    except (ValueError, TypeError):
+        return "other"
+    kinds = []
+    for step in design.split(";"):
+        label, _, body = step.partition(":") if ":" in step else ("", "", step)
+        label = _LABEL_NUMBERS.sub("", label).strip()  # "between 2.4 and 4.8" is a "between"
+        named = _KNOBS_NAMED.search(body)
+        what = "pure integral" if "pure integral" in body else named[1] if named else (
+            "omega_L" if "=" in body and label == "PM short" else "")
+        kinds.append(" ".join(w for w in (label, what) if w))
+    words = [k for k in kinds if k]
+    return " + ".join(words) if words and len(" + ".join(words)) <= 80 else "other"
+
+
+def balance_moves(examples: Sequence[Example], cap: int, seed: int) -> list[Example]:
+    """At most ``cap`` examples of each :func:`move_kind` (a seeded draw, order kept), so the
+    moves a teacher makes rarely are not drowned by its doublings."""
+    if cap < 1:
+        raise FinetuneError(f"--balance must be at least 1, got {cap}")
+    groups: dict[str, list[int]] = {}
+    for i, ex in enumerate(examples):
+        groups.setdefault(move_kind(ex.answer), []).append(i)
+    rng = random.Random(seed)
+    keep = {i for idx in groups.values() for i in (idx if len(idx) <= cap else rng.sample(idx, cap))}
+    return [ex for i, ex in enumerate(examples) if i in keep]
+
+
 def split_by_task(examples: Sequence[Example], validation: float, seed: int) -> tuple[list[Example], list[Example]]:
     """Seeded train/validation split of whole tasks (at least one validation task when there are two)."""
     if not 0 <= validation < 1:
@@ -429,12 +491,15 @@ def teacher_protocols(run_dirs: Sequence[str | Path]) -> list[str]:
 
 
 def build_dataset(run_dirs: Sequence[str | Path], out: str | Path, *, include_failed: bool = False,
-                  validation: float = 0.1, seed: int = 0, keep: str = "shortest") -> dict[str, Any]:
+                  validation: float = 0.1, seed: int = 0, keep: str = "shortest",
+                  balance: int | None = None) -> dict[str, Any]:
     """Write a ``datasets.DatasetDict`` (train, validation) to `out` plus ``out/stats.json``.
 
     Kept: trajectories that succeeded and that Python verified again from the trace
     (:func:`verified`); with ``keep="shortest"`` (the default) only the shortest per task
-    and kind of start (:func:`shortest`). Traces of evaluation tasks are refused.
+    and kind of start (:func:`shortest`). With ``balance``, at most that many training
+    examples of each kind of move (:func:`balance_moves`; validation keeps every one).
+    Traces of evaluation tasks are refused.
     """
     if keep not in ("shortest", "all"):
         raise FinetuneError(f"--keep must be 'shortest' or 'all', got {keep!r}")
@@ -448,12 +513,17 @@ def build_dataset(run_dirs: Sequence[str | Path], out: str | Path, *, include_fa
     if not examples:
         raise FinetuneError("no usable examples in the traces (no successful, verified trajectory?)")
     train, val = split_by_task(examples, validation, seed)
+    moves = Counter(move_kind(e.answer) for e in train)
+    if balance is not None:
+        train = balance_moves(train, balance, seed)
     examples_to_dataset(train, val).save_to_disk(str(out))
     stats = {
         "teacher_seeds": teacher_seeds(run_dirs), "protocols": teacher_protocols(run_dirs),
         "trace_files": len(files), "trajectories": {"finished": len(finished), "verified": sum(t.verified for t in finished),
                                      "kept": len(kept)},
         "keep": keep, "examples_before_dedup": len(raw), "include_failed": include_failed,
+        "balance": balance, "train_moves": {"before": dict(moves.most_common()),
+                                            "after": dict(Counter(move_kind(e.answer) for e in train).most_common())},
         "validation_fraction": validation, "seed": seed,
         "sources": sorted({str(Path(d).resolve()) for d in run_dirs}), "per_source": _per_source(run_dirs, kept),
         "all": _stats(examples), "train": _stats(train), "validation": _stats(val),

@@ -5,7 +5,7 @@ import math
 from hypothesis import given, strategies as st
 
 from controlagent.agents.rules import stepwise
-from controlagent.arithmetic import TOLERANCE, slips
+from controlagent.arithmetic import digits, slips
 from controlagent.memory import number, round_to
 from controlagent.plant import parse_plant
 from controlagent.requirements import Requirements
@@ -20,12 +20,28 @@ def test_a_result_rounded_to_two_digits_is_never_a_slip(a, b, op):
 
 
 @given(positive, positive, st.floats(1.2, 5.0))
-def test_a_result_off_by_more_than_the_tolerance_is_named(a, b, factor):
+def test_a_result_off_by_more_than_its_rounding_is_named(a, b, factor):
     wrong = round_to((a + b) * factor, 3)
-    if math.isclose(wrong, a + b, rel_tol=TOLERANCE):
-        return
     text = f"{number(a)}+{number(b)} = {number(wrong)}"
     assert slips(f"between {number(a)} and {number(b)}: {text}; /2 = {number(wrong / 2)}") == [text]
+
+
+@given(positive, positive)
+def test_a_sum_rounded_to_one_digit_is_named_when_two_digits_differ(a, b):
+    exact = a + b
+    one = round_to(exact, 1)
+    if math.isclose(one, round_to(exact, 2), rel_tol=1e-9) or abs(one - exact) <= 0.5 * 10 ** (
+            math.floor(math.log10(exact)) - 1):
+        return  # one digit is also the two-digit rounding (or a tie of it)
+    text = f"{number(a)}+{number(b)} = {number(one)}"
+    assert slips(f"between {number(a)} and {number(b)}: {text}") == [text]
+
+
+def test_digits_counts_what_is_written():
+    assert [digits(t) for t in ("9", "9.5", "0.090", "130", "100", "1e-5", "8.841e-05")] == [1, 2, 2, 2, 1, 1, 4]
+    assert slips("between 4.5 and 5: 4.5+5 = 9; /2 = 4.5") == ["4.5+5 = 9"]
+    assert slips("between 4.5 and 6: 4.5+6 = 10; /2 = 5") == []  # 10.5 to two digits ties at 10
+    assert slips("between 3 and 4.5: 3+4.5 = 7.5; /2 = 3.8") == []
 
 
 @given(st.text(max_size=200))

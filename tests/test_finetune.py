@@ -105,7 +105,7 @@ def test_a_false_bracket_or_an_unmeasured_answer_is_not_a_target(tmp_path: Path)
     from controlagent.finetune.data import trajectory_from_trace
     from controlagent.trace import TraceWriter
 
-    chat = [{"role": "user", "content": "Plant: G(s) = 19.95/(s + 0.3897)"}]
+    chat = [{"role": "user", "content": "Plant: G(s) = 19.95/(s + 0.3897)\nTried: #1 [0.5, 3] #2 [1, 3] #3 [1.5, 3]"}]
     steps = [("start", [0.5, 3.0], {"stable": True, "settling_time": 27.0}, None),  # slow
              ("slow: 2*0.5 = 1", [1.0, 3.0], {"stable": True, "settling_time": 6.4}, None),  # slow again
              ("between 0.5 and 1: 0.5+1 = 1.5; /2 = 0.75", [0.75, 3.0], {"stable": True, "settling_time": 12.0}, None),
@@ -123,6 +123,28 @@ def test_a_false_bracket_or_an_unmeasured_answer_is_not_a_target(tmp_path: Path)
     t = trajectory_from_trace(tmp_path / "t.jsonl")
     assert t is not None and t.iterations == 5
     assert [json.loads(e.answer)["design"] for e in t.examples] == ["start", "slow: 2*0.5 = 1", "slow: 2*1.5 = 3"]
+
+
+def test_steps_that_do_not_give_the_knobs_or_use_numbers_from_nowhere_are_not_targets(tmp_path: Path) -> None:
+    from controlagent.finetune.data import trajectory_from_trace
+    from controlagent.trace import TraceWriter
+
+    chat = [{"role": "user", "content": "Need: stable, PM >= 60 deg, Ts in [0.0002, 0.08994] s\nTried: #1 [120, 3] #2 [240, 30]"}]
+    steps = [("start: 12/0.1 = 120; beta_b 3", [120.0, 3.0], 0.2),  # 0.08994 is 0.09 to one digit, never 0.1
+             ("slow: 2*120 = 240", [240.0, 30.0], 0.15),  # the steps keep beta_b at 3
+             ("slow: 2*240 = 480", [480.0, 30.0], 0.05),  # measured from the design before: consistent
+             ("Raising the crossover again, to 300", [300.0, 3.0], 0.07)]  # prose: not judged by the steps
+    with TraceWriter(tmp_path / "t.jsonl") as tw:
+        tw.write("task", task="t", type="x", id=0, plant={"num": [0.6], "den": [1, -15], "delay": 0.0},
+                 requirements={"phase_margin_min": 60, "settling_time_min": 0.0002, "settling_time_max": 0.08994,
+                               "steadystate_error_max": 1e-4})
+        for k, (design, knobs, ts) in enumerate(steps, 1):
+            answer = {"design": design, "parameter": knobs}
+            tw.write("iteration", task="t", agent=2, iteration=k, messages=chat, raw_answer=json.dumps(answer),
+                     parsed=answer, parameter=knobs, metrics={"stable": True, "settling_time": ts}, error=None)
+        tw.write("final", task="t", success=True)
+    t = trajectory_from_trace(tmp_path / "t.jsonl")
+    assert [json.loads(e.answer)["parameter"] for e in t.examples] == [[480.0, 30.0], [300.0, 3.0]]
 
 
 def test_teacher_traces_become_a_dataset(tmp_path: Path) -> None:
@@ -402,3 +424,22 @@ def test_distillation_from_an_endpoint_to_a_local_adapter(isolated_home: Path, m
     reply = LlamaCppBackend(SMOLLM2, n_ctx=2048, adapter="student").chat(
         [{"role": "user", "content": "hi"}], temperature=0.0, max_tokens=4)
     assert reply.error is None or reply.text
+
+
+def test_balancing_caps_each_kind_of_move_and_keeps_the_rare_ones() -> None:
+    from controlagent.finetune.data import Example, balance_moves, move_kind
+
+    def ex(design: str, i: int) -> Example:
+        return Example([{"role": "user", "content": f"task {i}"}], json.dumps({"design": design, "parameter": [1, 3]}),
+                       f"t{i}", 1, 1, "x")
+
+    common = [ex(f"slow: 2*{i} = {2 * i}", i) for i in range(1, 40)]
+    rare = [ex("unstable twice: pure integral, beta_b 0, beta_l 1", 100), ex("PM short: 2*240 = 480", 101)]
+    kept = balance_moves(common[:20] + rare + common[20:], 5, seed=0)
+    kinds = [move_kind(e.answer) for e in kept]
+    assert kinds.count("slow") == 5 and "unstable twice pure integral" in kinds and "PM short omega_L" in kinds
+    assert kept == [e for e in common[:20] + rare + common[20:] if e in kept]  # the order is kept
+    assert balance_moves(common, 5, seed=0) == balance_moves(common, 5, seed=0)  # seeded
+    assert move_kind("not json") == "other" and move_kind('{"design": "I raise the crossover"}') == "other"
+    with pytest.raises(Exception, match="at least 1"):
+        balance_moves(common, 0, seed=0)

@@ -17,6 +17,7 @@ from typing import Any, Callable, Protocol, Sequence
 
 from controlagent._blas import single_thread_blas
 from controlagent.agents import templates
+from controlagent.agents.rules import STEP_CONSTANTS, STEP_WORDS
 from controlagent.agents.specs import AGENTS, AgentSpec
 from controlagent.agents.table import Candidate, design_table, render_table
 from controlagent import protocols
@@ -29,6 +30,7 @@ from controlagent.memory import Attempt, DesignMemory, best_attempt, crossover_m
 from controlagent.plant import Plant
 from controlagent.protocols import check_protocol
 from controlagent.requirements import Requirements, assess
+from controlagent.steps import step_defects
 from controlagent.trace import TraceWriter
 
 
@@ -263,7 +265,7 @@ def repeats(parsed: Any, attempts: Sequence[Attempt]) -> int | None:
     return None
 
 
-def rejection(parsed: Any, context: DesignContext, steps: bool) -> dict[str, Any] | None:
+def rejection(parsed: Any, context: DesignContext, steps: bool, prompt: str = "") -> dict[str, Any] | None:
     """Why an answer is asked again rather than measured, or None to measure it.
 
     ``{"repeats": line}`` when it repeats a measured design. With ``steps`` (the paper
@@ -271,7 +273,12 @@ def rejection(parsed: Any, context: DesignContext, steps: bool) -> dict[str, Any
 
     * ``slips``: steps written in its ``design`` with a wrong result (:func:`controlagent.arithmetic.slips`);
     * ``brackets``: a ``between a and b`` the measured designs contradict (:func:`controlagent.brackets.false_brackets`);
-    * ``bounds``: knobs outside their bounds, which Python could not measure.
+    * ``bounds``: knobs outside their bounds, which Python could not measure;
+    * for a ``design`` written in the teacher's steps only (:func:`controlagent.steps.in_steps`),
+      ``mismatches``: knobs other than the steps give, an unnamed one other than the last
+      measured design's (:func:`controlagent.steps.mismatches`), and ``ungrounded``: operands
+      that are not numbers of ``prompt`` (the user message), results written before them or
+      constants of the steps (:func:`controlagent.steps.ungrounded`; only with a ``prompt``).
 
     >>> from controlagent.plant import parse_plant
     >>> g = parse_plant("5/(s+2)")
@@ -291,6 +298,9 @@ def rejection(parsed: Any, context: DesignContext, steps: bool) -> dict[str, Any
     values = knob_values(parsed, context.spec)
     why = {"slips": slips(design), "brackets": false_brackets(design, moves),
            "bounds": out_of_bounds(values, context.spec) if values is not None else []}
+    if values is not None:
+        last = next((a.parameter for a in reversed(context.attempts) if a.performance is not None), None)
+        why |= step_defects(design, values, last, prompt, context.spec.knob_names, STEP_WORDS, STEP_CONSTANTS)
     why = {k: v for k, v in why.items() if v}
     return why or None
 
@@ -349,13 +359,14 @@ def _run_design(plant: Plant, req: Requirements, proposer: Proposer, spec: Agent
         ptok += answer.prompt_tokens
         ctok += answer.completion_tokens
         for n in range(1, MAX_RESAMPLES + 1 if getattr(proposer, "samples", False) else 1):
-            why = rejection(answer.parsed, context, steps) if options.python_agent else None
+            why = rejection(answer.parsed, context, steps, messages[-1]["content"]) if options.python_agent else None
             if why is None:
                 break
             if trace is not None:
                 trace.write("resample", task=task, iteration=k, repeats=why.get("repeats"),
                             slips=why.get("slips", []), brackets=why.get("brackets", []),
-                            bounds=why.get("bounds", []), raw_answer=answer.text,
+                            bounds=why.get("bounds", []), mismatches=why.get("mismatches", []),
+                            ungrounded=why.get("ungrounded", []), raw_answer=answer.text,
                             tokens={"prompt": answer.prompt_tokens, "completion": answer.completion_tokens})
             resamples += 1
             answer = proposer.propose(messages, schema, context, resample_options(options, n))

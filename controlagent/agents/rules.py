@@ -41,6 +41,11 @@ FIRST = 12.0  # omega_L = FIRST / Ts_max: a settling time near a third of the up
 LEAD_DOUBLE_UP_TO = 10.0  # the lead doubles while below this, then the PI shape does
 BETA_B_DOUBLE_UP_TO = 30.0
 BACK_OFF = 0.7  # omega_L factor when the phase margin is short and the shape is spent
+#: The numbers the steps may use that no prompt shows: doubling and halving, FIRST, BACK_OFF.
+STEP_CONSTANTS = (2.0, FIRST, BACK_OFF)
+#: Every word :func:`stepwise` writes besides the knob names: a text of only these is in its steps.
+STEP_WORDS = frozenset({"start", "again", "slow", "fast", "between", "and", "unstable", "twice", "pure",
+                        "integral", "PM", "short", "keep", "at", "most", "least"})
 
 
 def verdict(perf: Any, req: Requirements, plant: Plant) -> int:
