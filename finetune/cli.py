@@ -123,7 +123,7 @@ def data_command(
     keep: str = typer.Option("shortest", "--keep", help="shortest: per task (and kind of start) only the "
                              "trajectories of the fewest iterations; all: every verified one."),
     balance: Optional[int] = typer.Option(None, "--balance", help="At most N training examples of each kind of "
-                                          "move (the steps' labels: slow, between, PM short beta_b, ...), so "
+                                          "move (the steps' labels and directions: slow up, unstable down, PM short beta_b, ...), so "
                                           "rare moves are not drowned."),
 ) -> None:
     """Build the chat-format SFT dataset from verified design traces of any agent.

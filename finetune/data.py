@@ -404,16 +404,20 @@ def dedupe(examples: Iterable[Example]) -> list[Example]:
 
 _KNOBS_NAMED = re.compile(r"\b(beta_b|beta_l)\b")
 _LABEL_NUMBERS = re.compile(r"\s*\d.*$")
+_DOUBLE, _HALVE = re.compile(r"(?<![\d.])2\*"), re.compile(r"/2(?![\d.])")
 
 
 def move_kind(answer: str) -> str:
-    """The kind of move an answer's steps make, from their labels: ``slow``, ``between``,
-    ``PM short beta_b + slow``, ``unstable twice pure integral``; ``other`` for prose.
+    """The kind of move an answer's steps make, from their labels and which way a crossover
+    step goes: ``slow up``, ``unstable down``, ``between down``, ``PM short beta_b + slow up``,
+    ``unstable twice pure integral``; ``other`` for prose.
 
     >>> move_kind('{"design": "PM short: beta_b 2*24 = 48; slow: 2*120 = 240", "parameter": [240, 48]}')
-    'PM short beta_b + slow'
+    'PM short beta_b + slow up'
     >>> move_kind('{"design": "PM short: 2*240 = 480", "parameter": [480, 96]}')
-    'PM short omega_L'
+    'PM short omega_L up'
+    >>> move_kind('{"design": "unstable: 3/2 = 1.5", "parameter": [1.5, 3, 3]}')
+    'unstable down'
     """
     try:
         design = _design_text(json.loads(answer))
@@ -426,7 +430,9 @@ def move_kind(answer: str) -> str:
         named = _KNOBS_NAMED.search(body)
         what = "pure integral" if "pure integral" in body else named[1] if named else (
             "omega_L" if "=" in body and label == "PM short" else "")
-        kinds.append(" ".join(w for w in (label, what) if w))
+        way = "" if named or "=" not in body or label.startswith("start") else \
+            "up" if _DOUBLE.search(body) else "down" if _HALVE.search(body) else ""
+        kinds.append(" ".join(w for w in (label, what, way) if w))
     words = [k for k in kinds if k]
     return " + ".join(words) if words and len(" + ".join(words)) <= 80 else "other"
 

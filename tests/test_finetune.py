@@ -437,7 +437,7 @@ def test_balancing_caps_each_kind_of_move_and_keeps_the_rare_ones() -> None:
     rare = [ex("unstable twice: pure integral, beta_b 0, beta_l 1", 100), ex("PM short: 2*240 = 480", 101)]
     kept = balance_moves(common[:20] + rare + common[20:], 5, seed=0)
     kinds = [move_kind(e.answer) for e in kept]
-    assert kinds.count("slow") == 5 and "unstable twice pure integral" in kinds and "PM short omega_L" in kinds
+    assert kinds.count("slow up") == 5 and "unstable twice pure integral" in kinds and "PM short omega_L up" in kinds
     assert kept == [e for e in common[:20] + rare + common[20:] if e in kept]  # the order is kept
     assert balance_moves(common, 5, seed=0) == balance_moves(common, 5, seed=0)  # seeded
     assert move_kind("not json") == "other" and move_kind('{"design": "I raise the crossover"}') == "other"
