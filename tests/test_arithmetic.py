@@ -31,8 +31,8 @@ def test_a_sum_rounded_to_one_digit_is_named_when_two_digits_differ(a, b):
     exact = a + b
     one = round_to(exact, 1)
     if math.isclose(one, round_to(exact, 2), rel_tol=1e-9) or abs(one - exact) <= 0.5 * 10 ** (
-            math.floor(math.log10(exact)) - 1):
-        return  # one digit is also the two-digit rounding (or a tie of it)
+            math.floor(math.log10(exact)) - 1) * (1 + 1e-9):
+        return  # one digit is also the two-digit rounding (or a tie of it, as slips reads ties)
     text = f"{number(a)}+{number(b)} = {number(one)}"
     assert slips(f"between {number(a)} and {number(b)}: {text}") == [text]
 
