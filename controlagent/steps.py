@@ -45,8 +45,6 @@ _OPERANDS = re.compile(r"(?<![\w.-])" + _NUM + r"\s*[-+*/]\s*" + _NUM + r"\s*=")
 _CHAINED = re.compile(r"=\s*" + _NUM + r"\s*;\s*[*/]\s*" + _NUM + r"\s*=")
 _RESULT = re.compile(r"=\s*" + _NUM)
 _SHOWN = re.compile(r"(?<![\w.])(\d+(?:\.\d+)?(?:[eE][-+]?\d+)?)")
-
-
 _WORD = re.compile(r"[A-Za-z_]+")
 
 
@@ -88,10 +86,10 @@ def claimed(text: str, names: Sequence[str]) -> dict[int, float]:
         if clamp and last is not None:
             out[last] = float(clamp[1])
             continue
-        named = [i for i in range(1, len(names)) if patterns[i].search(piece)]
+        named = [(i, m) for i in range(1, len(names)) if (m := patterns[i].search(piece))]
         if named:
-            i = named[-1]
-            found = _LAST_NUM.findall(piece[patterns[i].search(piece).end():])  # type: ignore[union-attr]
+            i, m = named[-1]
+            found = _LAST_NUM.findall(piece[m.end():])
         elif "=" in piece:
             i, found = 0, _LAST_NUM.findall(piece.rsplit("=", 1)[-1])
         else:

@@ -19,6 +19,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, Callable, Iterable, Iterator, Sequence, TextIO
 
+from controlagent.agents.loop import knob_values
 from controlagent.agents.rules import STEP_CONSTANTS, STEP_WORDS
 from controlagent.agents.specs import AGENTS
 from controlagent.arithmetic import slips
@@ -295,11 +296,11 @@ def refused_target(r: dict[str, Any], moves: Sequence[tuple[float, int]],
     design = _design_text(r.get("parsed"))
     if r.get("error") or slips(design) or false_brackets(design, moves):
         return True
-    knobs, messages = r.get("parameter"), r.get("messages")
     agent = AGENTS.get(r.get("agent")) if isinstance(r.get("agent"), int) else None
-    if agent is None or not isinstance(knobs, list) or len(knobs) != len(agent.knob_names) or \
-            not all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in knobs):
+    knobs = knob_values({"parameter": r.get("parameter")}, agent) if agent is not None else None  # as measured
+    if knobs is None:
         return False
+    messages = r.get("messages")
     prompt = messages[-1].get("content", "") if isinstance(messages, list) and messages and \
         isinstance(messages[-1], dict) else ""
     return bool(step_defects(design, knobs, last, prompt if isinstance(prompt, str) else "",
@@ -402,7 +403,8 @@ def dedupe(examples: Iterable[Example]) -> list[Example]:
     return out
 
 
-_KNOBS_NAMED = re.compile(r"\b(beta_b|beta_l)\b")
+# The knobs besides the crossover, by name (beta_b, beta_l), as the agents' specs list them.
+_KNOBS_NAMED = re.compile(r"\b(" + "|".join(sorted({n for a in AGENTS.values() for n in a.knob_names[1:]})) + r")\b")
 _LABEL_NUMBERS = re.compile(r"\s*\d.*$")
 _DOUBLE, _HALVE = re.compile(r"(?<![\d.])2\*"), re.compile(r"/2(?![\d.])")
 
@@ -509,6 +511,8 @@ def build_dataset(run_dirs: Sequence[str | Path], out: str | Path, *, include_fa
     """
     if keep not in ("shortest", "all"):
         raise FinetuneError(f"--keep must be 'shortest' or 'all', got {keep!r}")
+    if balance is not None and balance < 1:
+        raise FinetuneError(f"--balance must be at least 1, got {balance}")  # before any trace is read
     files = trace_files(run_dirs)
     finished = [t for t in map(trajectory_from_trace, files) if t is not None]
     check_contamination(finished)
