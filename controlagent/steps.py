@@ -10,10 +10,13 @@ results of the steps (``docs/design-loop.md``):
   value of the design before;
 * :func:`ungrounded`: an operand that is neither a number the prompt shows (at the
   precision either writes it), nor a result written earlier in the same text, nor a
-  constant of the step language (``12/Ts_max``, doubling, halving).
+  constant of the step language (``12/Ts_max``, doubling, halving);
+* :func:`wrong_way`: a crossover moved against the verdict of the last measured design
+  (up from a design that was too fast, or unstable around a stable plant; down from one
+  that was too slow, or unstable around an unstable plant).
 
-Both hold only for a text in the step language (:func:`in_steps`): prose reasons in its own
-way and is not judged by them. Both name the defect so the loop can ask again; neither
+They hold only for a text in the step language (:func:`in_steps`): prose reasons in its own
+way and is not judged by them. Each names the defect so the loop can ask again; none
 supplies a number.
 
 >>> names = ("omega_L", "beta_b")
@@ -21,6 +24,8 @@ supplies a number.
 ['beta_b 480 where the steps give 48']
 >>> ungrounded("start: 12/0.1 = 120; beta_b 3", "Ts in [0.0001881, 0.08994] s", (2.0, 12.0))
 ['0.1']
+>>> wrong_way("unstable: 2*8 = 16", 16.0, [(4.0, 1), (8.0, -1)])
+['omega_L 16 above 8, whose loop calls for a lower one']
 """
 
 from __future__ import annotations
@@ -31,7 +36,7 @@ from typing import Collection, Sequence
 
 from controlagent.arithmetic import digits
 
-__all__ = ["claimed", "in_steps", "mismatches", "step_defects", "ungrounded"]
+__all__ = ["claimed", "in_steps", "mismatches", "step_defects", "ungrounded", "wrong_way"]
 
 #: Relative distance within which a knob equals the value its steps give (two digits written).
 CLAIM_TOLERANCE = 0.01
@@ -178,12 +183,40 @@ def ungrounded(text: str, prompt: str, constants: Sequence[float]) -> list[str]:
             if float(s) not in constants and not any(_same(s, p) for p in pool)]
 
 
+def wrong_way(text: str, omega: float, moves: Sequence[tuple[float, int]]) -> list[str]:
+    """The crossover ``omega`` of an answer when it moves against the last measured design.
+
+    ``moves`` are the measured designs' crossovers and the way each calls for, in the order
+    measured (:func:`controlagent.memory.crossover_moves`: +1 up, -1 down, 0 neither). A
+    ``between`` step is left to :func:`controlagent.brackets.false_brackets` (its rounded
+    midpoint may land a hair outside a narrow bracket) and a ``start`` step restarts.
+
+    >>> wrong_way("fast: 4/2 = 2", 2.0, [(4.0, -1)]), wrong_way("slow: 2*4 = 8", 2.0, [(4.0, 1)])
+    ([], ['omega_L 2 below 4, whose loop calls for a higher one'])
+    >>> wrong_way("between 2 and 4: 2+4 = 6; /2 = 3", 5.0, [(2.0, 1), (4.0, -1)])
+    []
+    """
+    if not moves or not math.isfinite(omega) or re.search(r"\b(between|start)\b", text):
+        return []
+    w, way = moves[-1]
+    if way == 0 or math.isclose(omega, w, rel_tol=CLAIM_TOLERANCE) or (omega - w) * way > 0:
+        return []
+    return [f"omega_L {_written(omega)} {'above' if way < 0 else 'below'} {_written(w)}, whose loop calls for a "
+            f"{'lower' if way < 0 else 'higher'} one"]
+
+
+def _written(x: float) -> str:
+    return f"{x:.4g}"
+
+
 def step_defects(text: str, values: Sequence[float], last: Sequence[float] | None, prompt: str,
-                 names: Sequence[str], words: Collection[str], constants: Sequence[float]) -> dict[str, list[str]]:
-    """``mismatches`` and ``ungrounded`` (only the non-empty ones) of a text in the steps of
-    ``words``; nothing for prose or without a ``prompt`` to ground operands in."""
+                 names: Sequence[str], words: Collection[str], constants: Sequence[float],
+                 moves: Sequence[tuple[float, int]] = ()) -> dict[str, list[str]]:
+    """``mismatches``, ``ungrounded`` and ``wrong_way`` (only the non-empty ones) of a text
+    in the steps of ``words``; nothing for prose; ``ungrounded`` only with a ``prompt``."""
     if not in_steps(text, set(words) | set(names)):
         return {}
     found = {"mismatches": mismatches(text, values, last, names),
-             "ungrounded": ungrounded(text, prompt, constants) if prompt else []}
+             "ungrounded": ungrounded(text, prompt, constants) if prompt else [],
+             "wrong_way": wrong_way(text, values[0], moves) if values else []}
     return {k: v for k, v in found.items() if v}

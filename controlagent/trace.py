@@ -17,11 +17,12 @@ Every record carries ``"trace_version": 1`` and ``"kind"``:
   repeated, or null), ``slips`` (the wrong steps of its ``design``), ``brackets`` (the
   brackets it wrote that the measured designs contradict), ``bounds`` (its knobs outside
   their bounds), ``mismatches`` (its knobs that its written steps do not give),
-  ``ungrounded`` (operands of its steps that come from nowhere), ``raw_answer``,
+  ``ungrounded`` (operands of its steps that come from nowhere), ``wrong_way`` (its
+  crossover moved against the last measured design's verdict), ``raw_answer``,
   ``tokens``: a model call whose answer repeated a measured design or, in the paper
   protocol, failed one of those checks, so it was asked again (same prompt, another
-  seed) instead of being measured. ``slips``, ``brackets``, ``bounds``, ``mismatches``
-  and ``ungrounded`` were added within version 1, so a missing field reads as none.
+  seed) instead of being measured. ``slips``, ``brackets``, ``bounds``, ``mismatches``,
+  ``ungrounded`` and ``wrong_way`` were added within version 1, so a missing field reads as none.
 * ``"final"``: ``task``, ``agent``, ``success``, ``iterations``, ``resamples``, ``parameter``,
   ``controller``, ``metrics``, ``verdicts``, ``reason``, ``tokens``, ``seconds``.
 

@@ -125,6 +125,9 @@ def data_command(
     balance: Optional[int] = typer.Option(None, "--balance", help="At most N training examples of each kind of "
                                           "move (the steps' labels and directions: slow up, unstable down, PM short beta_b, ...), so "
                                           "rare moves are not drowned."),
+    floor: Optional[int] = typer.Option(None, "--floor", help="Repeat the training examples of a kind of move "
+                                        "with fewer than N up to N (each at most 4 times), so a rare move is "
+                                        "seen about as often as a common one."),
 ) -> None:
     """Build the chat-format SFT dataset from verified design traces of any agent.
 
@@ -133,7 +136,7 @@ def data_command(
     from controlagent.finetune.data import build_dataset
 
     stats = build_dataset(runs, out, include_failed=include_failed, validation=validation, seed=seed, keep=keep,
-                          balance=balance)
+                          balance=balance, floor=floor)
     typer.echo(json.dumps({k: stats[k] for k in ("train", "validation")}, indent=2))
 
 

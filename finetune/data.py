@@ -291,8 +291,9 @@ def refused_target(r: dict[str, Any], moves: Sequence[tuple[float, int]],
                    last: Sequence[float] | None = None) -> bool:
     """Whether a traced answer is no training target: Python could not measure it, a step it
     wrote has a wrong result, it names a bracket that the earlier designs (``moves``) contradict,
-    or its steps do not give its knobs (``last``: the knobs measured before) or use a number
-    from nowhere (:func:`controlagent.steps.step_defects`)."""
+    or its steps do not give its knobs (``last``: the knobs measured before), use a number
+    from nowhere or move the crossover against the last design's verdict
+    (:func:`controlagent.steps.step_defects`)."""
     design = _design_text(r.get("parsed"))
     if r.get("error") or slips(design) or false_brackets(design, moves):
         return True
@@ -304,7 +305,7 @@ def refused_target(r: dict[str, Any], moves: Sequence[tuple[float, int]],
     prompt = messages[-1].get("content", "") if isinstance(messages, list) and messages and \
         isinstance(messages[-1], dict) else ""
     return bool(step_defects(design, knobs, last, prompt if isinstance(prompt, str) else "",
-                             agent.knob_names, STEP_WORDS, STEP_CONSTANTS))
+                             agent.knob_names, STEP_WORDS, STEP_CONSTANTS, moves))
 
 
 def trajectory_from_trace(path: Path) -> Trajectory | None:
@@ -439,17 +440,42 @@ def move_kind(answer: str) -> str:
     return " + ".join(words) if words and len(" + ".join(words)) <= 80 else "other"
 
 
-def balance_moves(examples: Sequence[Example], cap: int, seed: int) -> list[Example]:
+# A rare kind of move is repeated at most this many times by ``--floor``: more copies of a few
+# examples teach those examples, not the move.
+MAX_REPEAT = 4
+
+
+def balance_moves(examples: Sequence[Example], cap: int | None, seed: int,
+                  floor: int | None = None) -> list[Example]:
     """At most ``cap`` examples of each :func:`move_kind` (a seeded draw, order kept), so the
-    moves a teacher makes rarely are not drowned by its doublings."""
-    if cap < 1:
+    moves a teacher makes rarely are not drowned by its doublings; with ``floor``, a kind with
+    fewer examples is repeated up to ``floor`` (each example at most :data:`MAX_REPEAT` times).
+
+    >>> ex = lambda d: Example([], '{"design": "%s"}' % d, task="t", agent=1, iteration=1, source="s")
+    >>> got = balance_moves([ex("slow: 2*3 = 6")] * 5 + [ex("unstable: 3/2 = 1.5")], 2, 0, floor=3)
+    >>> sorted(Counter(move_kind(e.answer) for e in got).items())
+    [('slow up', 2), ('unstable down', 3)]
+    """
+    if cap is not None and cap < 1:
         raise FinetuneError(f"--balance must be at least 1, got {cap}")
+    if floor is not None and floor < 1:
+        raise FinetuneError(f"--floor must be at least 1, got {floor}")
     groups: dict[str, list[int]] = {}
     for i, ex in enumerate(examples):
         groups.setdefault(move_kind(ex.answer), []).append(i)
     rng = random.Random(seed)
-    keep = {i for idx in groups.values() for i in (idx if len(idx) <= cap else rng.sample(idx, cap))}
-    return [ex for i, ex in enumerate(examples) if i in keep]
+    copies: Counter[int] = Counter()
+    for idx in groups.values():
+        if cap is not None and len(idx) > cap:
+            copies.update(rng.sample(idx, cap))
+            continue
+        copies.update(idx)
+        want = min(floor or 0, MAX_REPEAT * len(idx)) - len(idx)
+        while want > 0:  # whole extra rounds first, then a seeded draw for the rest
+            take = idx if want >= len(idx) else rng.sample(idx, want)
+            copies.update(take)
+            want -= len(take)
+    return [ex for i, ex in enumerate(examples) for _ in range(copies[i])]
 
 
 def split_by_task(examples: Sequence[Example], validation: float, seed: int) -> tuple[list[Example], list[Example]]:
@@ -500,19 +526,21 @@ def teacher_protocols(run_dirs: Sequence[str | Path]) -> list[str]:
 
 def build_dataset(run_dirs: Sequence[str | Path], out: str | Path, *, include_failed: bool = False,
                   validation: float = 0.1, seed: int = 0, keep: str = "shortest",
-                  balance: int | None = None) -> dict[str, Any]:
+                  balance: int | None = None, floor: int | None = None) -> dict[str, Any]:
     """Write a ``datasets.DatasetDict`` (train, validation) to `out` plus ``out/stats.json``.
 
     Kept: trajectories that succeeded and that Python verified again from the trace
     (:func:`verified`); with ``keep="shortest"`` (the default) only the shortest per task
     and kind of start (:func:`shortest`). With ``balance``, at most that many training
-    examples of each kind of move (:func:`balance_moves`; validation keeps every one).
-    Traces of evaluation tasks are refused.
+    examples of each kind of move, and with ``floor`` rare kinds repeated up to that many
+    (:func:`balance_moves`; validation keeps every one, once). Traces of evaluation tasks are refused.
     """
     if keep not in ("shortest", "all"):
         raise FinetuneError(f"--keep must be 'shortest' or 'all', got {keep!r}")
     if balance is not None and balance < 1:
         raise FinetuneError(f"--balance must be at least 1, got {balance}")  # before any trace is read
+    if floor is not None and floor < 1:
+        raise FinetuneError(f"--floor must be at least 1, got {floor}")
     files = trace_files(run_dirs)
     finished = [t for t in map(trajectory_from_trace, files) if t is not None]
     check_contamination(finished)
@@ -524,15 +552,15 @@ def build_dataset(run_dirs: Sequence[str | Path], out: str | Path, *, include_fa
         raise FinetuneError("no usable examples in the traces (no successful, verified trajectory?)")
     train, val = split_by_task(examples, validation, seed)
     moves = Counter(move_kind(e.answer) for e in train)
-    if balance is not None:
-        train = balance_moves(train, balance, seed)
+    if balance is not None or floor is not None:
+        train = balance_moves(train, balance, seed, floor)
     examples_to_dataset(train, val).save_to_disk(str(out))
     stats = {
         "teacher_seeds": teacher_seeds(run_dirs), "protocols": teacher_protocols(run_dirs),
         "trace_files": len(files), "trajectories": {"finished": len(finished), "verified": sum(t.verified for t in finished),
                                      "kept": len(kept)},
         "keep": keep, "examples_before_dedup": len(raw), "include_failed": include_failed,
-        "balance": balance, "train_moves": {"before": dict(moves.most_common()),
+        "balance": balance, "floor": floor, "train_moves": {"before": dict(moves.most_common()),
                                             "after": dict(Counter(move_kind(e.answer) for e in train).most_common())},
         "validation_fraction": validation, "seed": seed,
         "sources": sorted({str(Path(d).resolve()) for d in run_dirs}), "per_source": _per_source(run_dirs, kept),

@@ -4,6 +4,7 @@
 from __future__ import annotations
 
 import json
+from collections import Counter
 from pathlib import Path
 
 import pytest
@@ -101,15 +102,17 @@ def test_an_answer_with_a_wrong_written_step_is_not_a_target(tmp_path: Path) -> 
     assert [json.loads(e.answer)["design"] for e in t.examples] == ["slow: 2*0.45 = 0.9"]
 
 
-def test_a_false_bracket_or_an_unmeasured_answer_is_not_a_target(tmp_path: Path) -> None:
+def test_a_false_bracket_a_wrong_way_or_an_unmeasured_answer_is_not_a_target(tmp_path: Path) -> None:
     from controlagent.finetune.data import trajectory_from_trace
     from controlagent.trace import TraceWriter
 
-    chat = [{"role": "user", "content": "Plant: G(s) = 19.95/(s + 0.3897)\nTried: #1 [0.5, 3] #2 [1, 3] #3 [1.5, 3]"}]
+    chat = [{"role": "user", "content": "Plant: G(s) = 19.95/(s + 0.3897)\nTried: #1 [0.5, 3] #2 [1, 3] #3 [1.5, 3] "
+                                        "#4 [0.75, 3]"}]
     steps = [("start", [0.5, 3.0], {"stable": True, "settling_time": 27.0}, None),  # slow
              ("slow: 2*0.5 = 1", [1.0, 3.0], {"stable": True, "settling_time": 6.4}, None),  # slow again
              ("between 0.5 and 1: 0.5+1 = 1.5; /2 = 0.75", [0.75, 3.0], {"stable": True, "settling_time": 12.0}, None),
              ("slow: 2*1 = 2; beta_b 2*3 = 600", [2.0, 600.0], None, "beta_b = 600 is above its bound <= 100"),
+             ("fast: 0.75/2 = 0.375", [0.375, 3.0], {"stable": True, "settling_time": 30.0}, None),  # down from slow
              ("slow: 2*1.5 = 3", [3.0, 3.0], {"stable": True, "settling_time": 3.0}, None)]
     with TraceWriter(tmp_path / "t.jsonl") as tw:
         tw.write("task", task="t", type="x", id=0, plant={"num": [19.95], "den": [1, 0.3897], "delay": 0.0},
@@ -121,7 +124,7 @@ def test_a_false_bracket_or_an_unmeasured_answer_is_not_a_target(tmp_path: Path)
                      parsed=answer, parameter=knobs, metrics=metrics, error=error)
         tw.write("final", task="t", success=True)
     t = trajectory_from_trace(tmp_path / "t.jsonl")
-    assert t is not None and t.iterations == 5
+    assert t is not None and t.iterations == 6
     assert [json.loads(e.answer)["design"] for e in t.examples] == ["start", "slow: 2*0.5 = 1", "slow: 2*1.5 = 3"]
 
 
@@ -443,3 +446,25 @@ def test_balancing_caps_each_kind_of_move_and_keeps_the_rare_ones() -> None:
     assert move_kind("not json") == "other" and move_kind('{"design": "I raise the crossover"}') == "other"
     with pytest.raises(Exception, match="at least 1"):
         balance_moves(common, 0, seed=0)
+
+
+def test_floor_repeats_a_rare_move_but_never_more_than_max_repeat_times() -> None:
+    from controlagent.finetune.data import MAX_REPEAT, Example, balance_moves, move_kind
+
+    def ex(design: str, i: int) -> Example:
+        return Example([{"role": "user", "content": f"task {i}"}], json.dumps({"design": design, "parameter": [1, 3]}),
+                       f"t{i}", 1, 1, "x")
+
+    common = [ex(f"slow: 2*{i} = {2 * i}", i) for i in range(1, 40)]
+    halvings = [ex(f"unstable: {2 * i}/2 = {i}", 200 + i) for i in range(1, 4)]
+    once = [ex("PM short: 2*240 = 480", 300)]
+    got = balance_moves(common + halvings + once, 10, seed=1, floor=8)
+    kinds = Counter(move_kind(e.answer) for e in got)
+    assert kinds == {"slow up": 10, "unstable down": 8, "PM short omega_L up": MAX_REPEAT}
+    per_halving = Counter(e.task for e in got if e in halvings)
+    assert set(per_halving) == {h.task for h in halvings} and max(per_halving.values()) <= MAX_REPEAT
+    assert max(per_halving.values()) - min(per_halving.values()) <= 1  # whole rounds before the draw
+    no_cap = balance_moves(common + halvings, None, seed=1, floor=8)
+    assert Counter(move_kind(e.answer) for e in no_cap) == {"slow up": 39, "unstable down": 8}
+    with pytest.raises(Exception, match="--floor must be at least 1"):
+        balance_moves(common, None, seed=0, floor=0)

@@ -11,7 +11,7 @@ from controlagent.agents.rules import STEP_CONSTANTS, STEP_WORDS, stepwise
 from controlagent.agents.specs import AGENTS
 from controlagent.plant import parse_plant
 from controlagent.requirements import Requirements
-from controlagent.steps import claimed, mismatches, step_defects, ungrounded
+from controlagent.steps import claimed, mismatches, step_defects, ungrounded, wrong_way
 from controleval.engineering import training_tasks
 from controleval.generate import generate
 
@@ -64,24 +64,49 @@ def test_an_operand_from_nowhere_is_named_at_the_precision_it_is_written() -> No
     assert ungrounded("PM short: 0.7*240 = 170", prompt, STEP_CONSTANTS) == []
 
 
+def test_a_crossover_moved_against_the_last_verdict_is_named_and_resampled() -> None:
+    # an unstable loop reads as too fast around a stable plant, too slow around an unstable one
+    assert wrong_way("unstable: 2*8 = 16", 16.0, [(4.0, 1), (8.0, -1)]) == [
+        "omega_L 16 above 8, whose loop calls for a lower one"]
+    assert wrong_way("unstable: 8/2 = 4", 4.0, [(8.0, 1)]) == ["omega_L 4 below 8, whose loop calls for a higher one"]
+    assert wrong_way("unstable: 8/2 = 4", 4.0, [(8.0, -1)]) == []
+    assert wrong_way("PM short: beta_l 2*3 = 6", 8.0, [(8.0, 0)]) == []  # kept, or the window holds
+    assert wrong_way("start again: 12/6 = 2; beta_b 3", 2.0, [(8.0, 1)]) == []
+    assert wrong_way("between 15.2 and 15.5: 15.2+15.5 = 30.7; /2 = 15", 15.0, [(15.2, 1)]) == []  # a bracket
+    assert wrong_way("slow: 2*8 = 16", 16.0, []) == []
+
+    g = parse_plant("100/(s^3 + 4s^2 + 29s + 50)")  # stable, three poles: high crossovers go unstable
+    req = Requirements(45, 0.5, 6.0)
+    unstable = run_design(g, req, _Scripted([("I try 8 rad/s", [8.0, 3.0, 3.0])]),
+                          options=LoopOptions(protocol="paper", compact=True, max_iter=1)).attempts
+    assert not unstable[0].performance.stable
+    context = DesignContext(AGENTS[g.agent], g, req, tuple(unstable))
+    doubled = {"design": "unstable: 2*8 = 16", "parameter": [16.0, 3.0, 3.0]}
+    assert rejection(doubled, context, True) == {"wrong_way": ["omega_L 16 above 8, whose loop calls for a lower one"]}
+    assert rejection({"design": "unstable: 8/2 = 4", "parameter": [4.0, 3.0, 3.0]}, context, True) is None
+    assert rejection({"design": "I try 16 rad/s", "parameter": [16.0, 3.0, 3.0]}, context, True) is None  # prose
+
+
+class _Scripted:
+    """Answers from a list, one per call; resampled like a model."""
+
+    backend, model, adapter, samples = "scripted", "scripted", None, True
+
+    def __init__(self, answers) -> None:
+        self.answers = list(answers)
+
+    def propose(self, messages, schema, context, options) -> Answer:
+        design, knobs = self.answers.pop(0)
+        parsed = {"design": design, "parameter": knobs}
+        return Answer(json.dumps(parsed), parsed)
+
 def test_prose_is_not_judged_by_the_steps_and_a_slip_in_steps_is_resampled() -> None:
     prose = step_defects("Raise the crossover to 960 and keep beta_b near 480", [960, 480], [480, 48], "",
                          AGENTS[2].knob_names, STEP_WORDS, STEP_CONSTANTS)
     assert prose == {}
 
-    class Copying:
-        backend, model, adapter, samples = "scripted", "copying", None, True
-
-        def __init__(self, answers) -> None:
-            self.answers = list(answers)
-
-        def propose(self, messages, schema, context, options) -> Answer:
-            design, knobs = self.answers.pop(0)
-            parsed = {"design": design, "parameter": knobs}
-            return Answer(json.dumps(parsed), parsed)
-
     g, req = parse_plant("0.585/(s-14.8)"), Requirements(89.9, 0.0002, 0.09)  # a PM no design reaches
-    copying = Copying([("start: 12/0.09 = 130; beta_b 3", [130.0, 3.0]),
+    copying = _Scripted([("start: 12/0.09 = 130; beta_b 3", [130.0, 3.0]),
                        ("slow: 2*130 = 260", [260.0, 130.0]),  # beta_b copied from the crossover
                        ("slow: 2*130 = 260", [260.0, 3.0])])
     result = run_design(g, req, copying, options=LoopOptions(protocol="paper", compact=True, max_iter=2))
@@ -92,8 +117,8 @@ def test_prose_is_not_judged_by_the_steps_and_a_slip_in_steps_is_resampled() -> 
 @given(st.text(max_size=120), st.lists(st.floats(0, 1e4), min_size=3, max_size=3),
        st.none() | st.lists(st.floats(0, 1e4), min_size=3, max_size=3), st.text(max_size=80))
 def test_any_text_is_read_without_error(text, values, last, prompt) -> None:
-    found = step_defects(text, values, last, prompt, NAMES, STEP_WORDS, STEP_CONSTANTS)
-    assert set(found) <= {"mismatches", "ungrounded"} and all(found.values())
+    found = step_defects(text, values, last, prompt, NAMES, STEP_WORDS, STEP_CONSTANTS, [(values[0] * 2, 1)])
+    assert set(found) <= {"mismatches", "ungrounded", "wrong_way"} and all(found.values())
     assert all(s in text for s in ungrounded(text, prompt, STEP_CONSTANTS))
 
 

@@ -278,7 +278,9 @@ def rejection(parsed: Any, context: DesignContext, steps: bool, prompt: str = ""
       ``mismatches``: knobs other than the steps give, an unnamed one other than the last
       measured design's (:func:`controlagent.steps.mismatches`), and ``ungrounded``: operands
       that are not numbers of ``prompt`` (the user message), results written before them or
-      constants of the steps (:func:`controlagent.steps.ungrounded`; only with a ``prompt``).
+      constants of the steps (:func:`controlagent.steps.ungrounded`; only with a ``prompt``),
+      and ``wrong_way``: a crossover moved against the last measured design's verdict
+      (:func:`controlagent.steps.wrong_way`).
 
     >>> from controlagent.plant import parse_plant
     >>> g = parse_plant("5/(s+2)")
@@ -300,7 +302,8 @@ def rejection(parsed: Any, context: DesignContext, steps: bool, prompt: str = ""
            "bounds": out_of_bounds(values, context.spec) if values is not None else []}
     if values is not None:
         last = next((a.parameter for a in reversed(context.attempts) if a.performance is not None), None)
-        why |= step_defects(design, values, last, prompt, context.spec.knob_names, STEP_WORDS, STEP_CONSTANTS)
+        why |= step_defects(design, values, last, prompt, context.spec.knob_names, STEP_WORDS, STEP_CONSTANTS,
+                            moves)
     why = {k: v for k, v in why.items() if v}
     return why or None
 
@@ -366,7 +369,8 @@ def _run_design(plant: Plant, req: Requirements, proposer: Proposer, spec: Agent
                 trace.write("resample", task=task, iteration=k, repeats=why.get("repeats"),
                             slips=why.get("slips", []), brackets=why.get("brackets", []),
                             bounds=why.get("bounds", []), mismatches=why.get("mismatches", []),
-                            ungrounded=why.get("ungrounded", []), raw_answer=answer.text,
+                            ungrounded=why.get("ungrounded", []), wrong_way=why.get("wrong_way", []),
+                            raw_answer=answer.text,
                             tokens={"prompt": answer.prompt_tokens, "completion": answer.completion_tokens})
             resamples += 1
             answer = proposer.propose(messages, schema, context, resample_options(options, n))
