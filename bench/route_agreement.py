@@ -18,7 +18,7 @@ from controlagent.agents.router import route
 from controlagent.llm.factory import make_backend
 from controleval.runner import load_task_set
 
-ADAPTERS = ("controlagent-paper-smollm2-135m-v4", "controlagent-smollm2-135m")
+ADAPTERS = ("controlagent-paper-smollm2-135m-v12", "controlagent-smollm2-135m")
 
 
 def main() -> None:

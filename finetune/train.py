@@ -307,7 +307,7 @@ def dataset_summary(path: str) -> dict[str, Any]:
     seeds and counts (so each round of expert iteration is on record)."""
     stats_file = Path(path) / "stats.json"
     stats = json.loads(stats_file.read_text("utf-8")) if stats_file.is_file() else {}
-    keys = ("teacher_seeds", "protocols", "trajectories", "keep", "per_source")
+    keys = ("teacher_seeds", "protocols", "trajectories", "keep", "balance", "floor", "per_source")
     return {"path": path, **{k: stats[k] for k in keys if k in stats},
             "examples": {k: (stats.get(k) or {}).get("examples") for k in ("train", "validation")}}
 

@@ -93,7 +93,7 @@ def test_design_rejects_bad_specs_before_any_model_runs(args, message, tmp_path)
 def test_design_in_the_paper_protocol_runs_the_shipped_specialist(tmp_path):
     out = tmp_path / "paper"
     payload = run_design_json(out, "--protocol", "paper")
-    assert payload["protocol"] == "paper" and payload["adapter"] == "controlagent-paper-smollm2-135m-v4"
+    assert payload["protocol"] == "paper" and payload["adapter"] == "controlagent-paper-smollm2-135m-v12"
     records = check_outputs_agree(out, payload)
     assert records[0]["protocol"] == "paper"
     first = next(r for r in records if r["kind"] == "iteration")

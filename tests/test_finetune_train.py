@@ -180,3 +180,13 @@ def test_shipped_recipes_load_and_train_a_registered_base_on_runs_data(path: Pat
     runs = (path.parent.parent.parent / "runs").resolve()
     assert Path(recipe.dataset).parent == runs and Path(recipe.out).parent == runs  # never inside the package
     assert recipe.val_limit >= 0 and (recipe.max_steps > 0 or recipe.epochs > 0)
+
+
+def test_a_segment_records_how_its_dataset_was_balanced(tmp_path: Path) -> None:
+    stats = {"teacher_seeds": [1018], "protocols": ["paper"], "keep": "shortest", "balance": 200, "floor": 200,
+             "train": {"examples": 7}, "validation": {"examples": 2}, "all": {"examples": 9}}
+    (tmp_path / "stats.json").write_text(json.dumps(stats), "utf-8")
+    summary = T.dataset_summary(str(tmp_path))
+    assert (summary["balance"], summary["floor"], summary["examples"]) == (200, 200, {"train": 7, "validation": 2})
+    assert "all" not in summary and T.dataset_summary(str(tmp_path / "none")) == {
+        "path": str(tmp_path / "none"), "examples": {"train": None, "validation": None}}

@@ -97,7 +97,7 @@ def test_ca_design_loads_the_embedded_model_once(closed_cache, tmp_path):
              for i, p in enumerate(("1/(s*(s+1))", "exp(-0.5*s)/(2*s+1)"))]
     assert llamacpp._cached[1] is loaded  # the very same llama.cpp model object: not reloaded
     assert first.load_seconds > 0 and all(d.load_seconds == 0 for d in later)
-    assert first.adapter == "controlagent-paper-smollm2-135m-v4" and first.routing == "computed"
+    assert first.adapter == "controlagent-paper-smollm2-135m-v12" and first.routing == "computed"
     assert first.route.llm_agent is None and len(cached_agents()) == 1
     route = json.loads(later[0].trace.read_text().splitlines()[0])
     assert route["routing"] == "computed" and route["load_seconds"] == 0
@@ -113,7 +113,7 @@ def test_ca_design_loads_the_embedded_model_once(closed_cache, tmp_path):
 def test_an_agent_holds_the_embedded_model(closed_cache):
     needs_llama_cpp()
     with ca.Agent(protocol="paper") as agent:
-        assert agent.load_seconds > 0 and agent.adapter == "controlagent-paper-smollm2-135m-v4"
+        assert agent.load_seconds > 0 and agent.adapter == "controlagent-paper-smollm2-135m-v12"
         d = agent.design(DEMO, pm=71.54, ts=(0.005, 3.726), max_iter=2)
         assert d.load_seconds == agent.load_seconds and d.iterations <= 2 and d.tokens["prompt"] > 100
         again = agent.design(DEMO, pm=71.54, ts=(0.005, 3.726), max_iter=1)
