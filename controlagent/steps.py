@@ -51,6 +51,7 @@ _CHAINED = re.compile(r"=\s*" + _NUM + r"\s*;\s*[*/]\s*" + _NUM + r"\s*=")
 _RESULT = re.compile(r"=\s*" + _NUM)
 _SHOWN = re.compile(r"(?<![\w.])(\d+(?:\.\d+)?(?:[eE][-+]?\d+)?)")
 _WORD = re.compile(r"[A-Za-z_]+")
+_NOT_JUDGED_WAY = re.compile(r"\b(between|start)\b")  # a bracket is judged as one; a start restarts
 
 
 def in_steps(text: str, words: Collection[str]) -> bool:
@@ -196,17 +197,13 @@ def wrong_way(text: str, omega: float, moves: Sequence[tuple[float, int]]) -> li
     >>> wrong_way("between 2 and 4: 2+4 = 6; /2 = 3", 5.0, [(2.0, 1), (4.0, -1)])
     []
     """
-    if not moves or not math.isfinite(omega) or re.search(r"\b(between|start)\b", text):
+    if not moves or not math.isfinite(omega) or _NOT_JUDGED_WAY.search(text):
         return []
     w, way = moves[-1]
     if way == 0 or math.isclose(omega, w, rel_tol=CLAIM_TOLERANCE) or (omega - w) * way > 0:
         return []
-    return [f"omega_L {_written(omega)} {'above' if way < 0 else 'below'} {_written(w)}, whose loop calls for a "
+    return [f"omega_L {omega:g} {'above' if way < 0 else 'below'} {w:g}, whose loop calls for a "
             f"{'lower' if way < 0 else 'higher'} one"]
-
-
-def _written(x: float) -> str:
-    return f"{x:.4g}"
 
 
 def step_defects(text: str, values: Sequence[float], last: Sequence[float] | None, prompt: str,

@@ -445,6 +445,13 @@ def move_kind(answer: str) -> str:
 MAX_REPEAT = 4
 
 
+def check_balance(cap: int | None, floor: int | None) -> None:
+    """Refuse a ``--balance`` or ``--floor`` below 1 (None: not asked for)."""
+    for flag, n in (("--balance", cap), ("--floor", floor)):
+        if n is not None and n < 1:
+            raise FinetuneError(f"{flag} must be at least 1, got {n}")
+
+
 def balance_moves(examples: Sequence[Example], cap: int | None, seed: int,
                   floor: int | None = None) -> list[Example]:
     """At most ``cap`` examples of each :func:`move_kind` (a seeded draw, order kept), so the
@@ -456,10 +463,7 @@ def balance_moves(examples: Sequence[Example], cap: int | None, seed: int,
     >>> sorted(Counter(move_kind(e.answer) for e in got).items())
     [('slow up', 2), ('unstable down', 3)]
     """
-    if cap is not None and cap < 1:
-        raise FinetuneError(f"--balance must be at least 1, got {cap}")
-    if floor is not None and floor < 1:
-        raise FinetuneError(f"--floor must be at least 1, got {floor}")
+    check_balance(cap, floor)
     groups: dict[str, list[int]] = {}
     for i, ex in enumerate(examples):
         groups.setdefault(move_kind(ex.answer), []).append(i)
@@ -537,10 +541,7 @@ def build_dataset(run_dirs: Sequence[str | Path], out: str | Path, *, include_fa
     """
     if keep not in ("shortest", "all"):
         raise FinetuneError(f"--keep must be 'shortest' or 'all', got {keep!r}")
-    if balance is not None and balance < 1:
-        raise FinetuneError(f"--balance must be at least 1, got {balance}")  # before any trace is read
-    if floor is not None and floor < 1:
-        raise FinetuneError(f"--floor must be at least 1, got {floor}")
+    check_balance(balance, floor)  # before any trace is read
     files = trace_files(run_dirs)
     finished = [t for t in map(trajectory_from_trace, files) if t is not None]
     check_contamination(finished)
