@@ -12,7 +12,6 @@ from __future__ import annotations
 import hashlib
 import json
 import random
-import re
 import sys
 from collections import Counter
 from dataclasses import dataclass
@@ -25,6 +24,7 @@ from controlagent.agents.specs import AGENTS
 from controlagent.arithmetic import slips
 from controlagent.brackets import false_brackets
 from controlagent.errors import ControlAgentError
+from controlagent.finetune.moves import design_text, move_kind
 from controlagent.protocols import DEFAULT, get as get_protocol
 from controlagent.steps import step_defects
 from controlagent.trace import read_trace
@@ -262,10 +262,6 @@ class Trajectory:
     verified: bool  # it succeeded, and Python confirmed that from the trace's numbers
 
 
-def _design_text(parsed: Any) -> str:
-    return parsed.get("design", "") if isinstance(parsed, dict) else ""
-
-
 def _move_reader(task: dict[str, Any] | None) -> Callable[[dict[str, Any]], tuple[float, int] | None]:
     """A function giving a traced iteration's crossover and the move its settling time called
     for (:func:`controlagent.memory.direction`), or None when it measured nothing."""
@@ -294,7 +290,7 @@ def refused_target(r: dict[str, Any], moves: Sequence[tuple[float, int]],
     or its steps do not give its knobs (``last``: the knobs measured before), use a number
     from nowhere or move the crossover against the last design's verdict
     (:func:`controlagent.steps.step_defects`)."""
-    design = _design_text(r.get("parsed"))
+    design = design_text(r.get("parsed"))
     if r.get("error") or slips(design) or false_brackets(design, moves):
         return True
     agent = AGENTS.get(r.get("agent")) if isinstance(r.get("agent"), int) else None
@@ -402,42 +398,6 @@ def dedupe(examples: Iterable[Example]) -> list[Example]:
             seen.add(key)
             out.append(ex)
     return out
-
-
-# The knobs besides the crossover, by name (beta_b, beta_l), as the agents' specs list them.
-_KNOBS_NAMED = re.compile(r"\b(" + "|".join(sorted({n for a in AGENTS.values() for n in a.knob_names[1:]})) + r")\b")
-_LABEL_NUMBERS = re.compile(r"\s*\d.*$")
-_DOUBLE, _HALVE = re.compile(r"(?<![\d.])2\*"), re.compile(r"/2(?![\d.])")
-
-
-def move_kind(answer: str) -> str:
-    """The kind of move an answer's steps make, from their labels and which way a crossover
-    step goes: ``slow up``, ``unstable down``, ``between down``, ``PM short beta_b + slow up``,
-    ``unstable twice pure integral``; ``other`` for prose.
-
-    >>> move_kind('{"design": "PM short: beta_b 2*24 = 48; slow: 2*120 = 240", "parameter": [240, 48]}')
-    'PM short beta_b + slow up'
-    >>> move_kind('{"design": "PM short: 2*240 = 480", "parameter": [480, 96]}')
-    'PM short omega_L up'
-    >>> move_kind('{"design": "unstable: 3/2 = 1.5", "parameter": [1.5, 3, 3]}')
-    'unstable down'
-    """
-    try:
-        design = _design_text(json.loads(answer))
-    except (ValueError, TypeError):
-        return "other"
-    kinds = []
-    for step in design.split(";"):
-        label, _, body = step.partition(":") if ":" in step else ("", "", step)
-        label = _LABEL_NUMBERS.sub("", label).strip()  # "between 2.4 and 4.8" is a "between"
-        named = _KNOBS_NAMED.search(body)
-        what = "pure integral" if "pure integral" in body else named[1] if named else (
-            "omega_L" if "=" in body and label == "PM short" else "")
-        way = "" if named or "=" not in body or label.startswith("start") else \
-            "up" if _DOUBLE.search(body) else "down" if _HALVE.search(body) else ""
-        kinds.append(" ".join(w for w in (label, what, way) if w))
-    words = [k for k in kinds if k]
-    return " + ".join(words) if words and len(" + ".join(words)) <= 80 else "other"
 
 
 # A rare kind of move is repeated at most this many times by ``--floor``: more copies of a few

@@ -430,7 +430,8 @@ def test_distillation_from_an_endpoint_to_a_local_adapter(isolated_home: Path, m
 
 
 def test_balancing_caps_each_kind_of_move_and_keeps_the_rare_ones() -> None:
-    from controlagent.finetune.data import Example, balance_moves, move_kind
+    from controlagent.finetune.data import Example, balance_moves
+    from controlagent.finetune.moves import move_kind
 
     def ex(design: str, i: int) -> Example:
         return Example([{"role": "user", "content": f"task {i}"}], json.dumps({"design": design, "parameter": [1, 3]}),
@@ -449,7 +450,8 @@ def test_balancing_caps_each_kind_of_move_and_keeps_the_rare_ones() -> None:
 
 
 def test_floor_repeats_a_rare_move_but_never_more_than_max_repeat_times() -> None:
-    from controlagent.finetune.data import MAX_REPEAT, Example, balance_moves, move_kind
+    from controlagent.finetune.data import MAX_REPEAT, Example, balance_moves
+    from controlagent.finetune.moves import move_kind
 
     def ex(design: str, i: int) -> Example:
         return Example([{"role": "user", "content": f"task {i}"}], json.dumps({"design": design, "parameter": [1, 3]}),
