@@ -16,19 +16,25 @@ from __future__ import annotations
 import argparse
 import math
 import statistics
+import sys
 import time
 import warnings
+from pathlib import Path
 
 import control as ct
 import numpy as np
 from scipy.integrate import solve_ivp
 from scipy.signal import tf2ss
 
-from controlagent.analysis import evaluate, pade, settling_time_of, simulate_delayed_step
-from controlagent.agents.specs import LEAD_AGENTS
-from controlagent.loopshape import loop_shaping
-from controlagent.plant import Plant
-from controlagent.requirements import Requirements, assess
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
+
+from reference import grid_figures, rk4_step  # noqa: E402
+
+from controlagent.analysis import evaluate, pade  # noqa: E402
+from controlagent.agents.specs import LEAD_AGENTS  # noqa: E402
+from controlagent.loopshape import loop_shaping  # noqa: E402
+from controlagent.plant import Plant  # noqa: E402
+from controlagent.requirements import Requirements, assess  # noqa: E402
 
 
 def random_design(rng: np.random.Generator) -> tuple[Plant, float, float, float | None, Requirements]:
@@ -88,15 +94,16 @@ def python_control_pipeline(plant: Plant, num, den, req: Requirements) -> tuple[
 def reference_ts(plant: Plant, k, t_end: float) -> float:
     """Independent settling time: tight ODE solve (rational) or exact delayed simulation."""
     if plant.delay:
-        t, y = simulate_delayed_step(plant, k, t_end, steps_per_delay=200)
-        return settling_time_of(t, y, 1.0)
+        t, y = rk4_step(plant.num, plant.den, k.num, k.den, plant.delay, t_end, plant.delay / 200)
+        return grid_figures(t, y, 1.0)["settling_time"] or math.inf
     T = ct.feedback(ct.tf(plant.num, plant.den) * ct.tf(k.num, k.den))
     n, d = T.num[0][0], T.den[0][0]
     a, b, c, dd = tf2ss(n, d)
     sol = solve_ivp(lambda _, x: a @ x + b[:, 0], (0, t_end), np.zeros(a.shape[0]), method="DOP853",
                     rtol=1e-11, atol=1e-13, dense_output=True)
     t = np.linspace(0, t_end, 400_001)
-    return settling_time_of(t, (c @ sol.sol(t))[0] + dd[0, 0], float(np.polyval(n, 0) / np.polyval(d, 0)))
+    ts = grid_figures(t, (c @ sol.sol(t))[0] + dd[0, 0], float(np.polyval(n, 0) / np.polyval(d, 0)))["settling_time"]
+    return math.inf if ts is None else ts
 
 
 def main() -> None:
@@ -138,7 +145,10 @@ def main() -> None:
         disagreements.append(f"  agent {plant.agent}: ours {'pass' if ok_ours else 'fail'}, "
                              f"python-control {'pass' if ok_ct else 'fail'} -- {why}")
     mo, mc = statistics.median(ours_t) * 1e3, statistics.median(ct_t) * 1e3
+    delayed = [t for t, (plant, *_) in zip(ours_t, designs) if plant.delay]
     print(f"designs evaluated: {len(designs)} (successes by our verdict: {successes})")
+    print(f"ours per design: median {mo:.3f} ms, 90th percentile {np.percentile(ours_t, 90) * 1e3:.3f} ms; "
+          f"delayed designs ({len(delayed)}): median {statistics.median(delayed) * 1e3:.3f} ms")
     print(f"median per design: ours {mo:.3f} ms, python-control pipeline {mc:.3f} ms, ratio {mc / mo:.1f}x")
     print(f"verdict disagreements: {len(disagreements)}; wrong verdicts of ours (vs independent reference): {wrong_ours}")
     for line in disagreements:

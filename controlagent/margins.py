@@ -100,28 +100,71 @@ class Loop:
         return v * np.exp(-jw * self.delay) if self.delay else v
 
 
-def _root_scale(p: np.ndarray) -> list[float]:
-    """Geometric mean of the nonzero roots' magnitudes, from the coefficients alone."""
-    nz = np.flatnonzero(p)
-    if nz.size < 2:
-        return []
-    deg = int(nz[-1] - nz[0])
-    return [abs(p[nz[-1]] / p[nz[0]]) ** (1.0 / deg)]
+def _roots(p: np.ndarray) -> np.ndarray:
+    p = trim(np.asarray(p, float))
+    return np.roots(p) if p.size > 1 else np.zeros(0, complex)
+
+
+def _asymptote_crossings(loop: Loop) -> list[float]:
+    """Where the low- and high-frequency asymptotes ``c w^-r`` of ``|L(jw)|`` reach 1."""
+    num, den = trim(np.asarray(loop.num, float)), trim(np.asarray(loop.den, float))
+    out = []
+    i, j = np.flatnonzero(num[::-1]), np.flatnonzero(den[::-1])  # lowest powers present
+    if i.size and j.size:
+        r, c = int(j[0] - i[0]), abs(num[::-1][i[0]] / den[::-1][j[0]])
+        if r != 0 and c > 0:
+            out.append(c ** (1.0 / r))
+    r, c = den.size - num.size, abs(num[0] / den[0])
+    if r != 0 and c > 0:
+        out.append(c ** (1.0 / r))
+    return out
 
 
 def _freq_scale(loop: Loop, extra: list[float]) -> tuple[float, float, float]:
-    """Characteristic frequency and a generous [lo, hi] scan range for the loop."""
-    mags = _root_scale(loop.num) + _root_scale(loop.den) + [w for w in extra if w > 0]
+    """Characteristic frequency and a [lo, hi] range outside which ``L`` follows its asymptotes.
+
+    The range reaches three decades beyond every pole, zero and asymptote crossing, so no
+    crossover lies outside it.
+    """
+    roots = np.concatenate([_roots(loop.num), _roots(loop.den)])
+    mags = [float(m) for m in np.abs(roots) if m > 0] + _asymptote_crossings(loop) + [w for w in extra if w > 0]
     if loop.delay:
         mags.append(1.0 / loop.delay)
-    if not mags:
-        mags = [1.0]
+    mags = [m for m in mags if math.isfinite(m) and m > 0] or [1.0]
     w0 = math.exp(sum(math.log(m) for m in mags) / len(mags))
-    return w0, min(mags) / 1e4, max(mags) * 1e4
+    return w0, min(mags) / 1e3, max(mags) * 1e3
+
+
+def frequency_grid(loop: Loop, lo: float, hi: float) -> np.ndarray:
+    """A log grid over ``[lo, hi]`` (40 points a decade), dense around every lightly damped
+    pole and zero (within a few damping widths of it), so neither of the two crossings a
+    resonance can cause is stepped over."""
+    pieces = [np.geomspace(lo, hi, int(40 * math.log10(hi / lo)) + 2)]
+    side = np.concatenate([[0.0], np.geomspace(1e-3, 40.0, 60)])
+    for r in np.concatenate([_roots(loop.num), _roots(loop.den)]):
+        wd, sigma = abs(r.imag), abs(r.real)
+        if wd > 0 and sigma < 0.5 * abs(r):
+            width = max(sigma, 1e-9 * wd)
+            pieces += [wd + width * side, wd - width * side]
+    grid = np.concatenate(pieces)
+    return np.unique(grid[(grid >= lo) & (grid <= hi)])
+
+
+def _sign_changes(f, grid: np.ndarray, vals: np.ndarray) -> list[float]:
+    """Roots of ``f`` bracketed by sign changes of its values on the grid (Brent's method)."""
+    out = [float(w) for w in grid[vals == 0]]
+    for i in np.flatnonzero(np.sign(vals[:-1]) * np.sign(vals[1:]) < 0):
+        out.append(brentq(f, grid[i], grid[i + 1], xtol=1e-14 * grid[i], rtol=1e-13))
+    return out
 
 
 def gain_crossovers(loop: Loop, w0: float, lo: float, hi: float) -> list[float]:
-    """Every positive w with |L(jw)| = 1 (delay does not change |L|)."""
+    """Every positive w with |L(jw)| = 1 (delay does not change |L|).
+
+    Sign changes of ``log |L|`` on :func:`frequency_grid`, solved by Brent's method, and
+    the positive roots of ``|N(jw)|^2 - |D(jw)|^2`` (which also find a tangency), each
+    polished and checked on the exact ``|L|``.
+    """
     n, d = _jw_poly(loop.num, w0), _jw_poly(loop.den, w0)
     nn, dd = np.convolve(n, np.conj(n)).real, np.convolve(d, np.conj(d)).real
     size = max(nn.size, dd.size)
@@ -131,25 +174,18 @@ def gain_crossovers(loop: Loop, w0: float, lo: float, hi: float) -> list[float]:
     def f(w: float) -> float:
         return math.log(abs(loop.resp(w)))
 
-    found = _dedupe([w for w in (_polish(f, w, lo / 10, hi * 10) for w in cands) if abs(f(w)) < 1e-6])
-    return _scan_if_inconsistent(f, found, lo, hi)
+    grid = frequency_grid(loop, lo, hi)
+    with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
+        mags = np.abs(loop.resp_vec(grid))
+        vals = np.where(np.isfinite(mags) & (mags > 0), np.log(np.where(mags > 0, mags, 1.0)),
+                        np.where(mags > 0, 1.0, -1.0))
+    polished = [w for w in (_polish(f, w, lo / 10, hi * 10) for w in cands) if _near_one(loop, w)]
+    return _dedupe(_sign_changes(f, grid, vals) + polished)
 
 
-def _scan_if_inconsistent(f, found: list[float], lo: float, hi: float) -> list[float]:
-    """Cheap guard on the polynomial roots: the sign change of f between the scan ends
-    must match the parity of the roots found; if not, scan a log grid for brackets."""
-    a, b = min([lo, *found]) / 10, max([hi, *found]) * 10
-    fa, fb = f(a), f(b)
-    if (len(found) % 2 == 1) == (fa * fb < 0):
-        return found
-    grid = np.geomspace(a, b, 400)
-    vals = np.array([f(w) for w in grid])
-    extra = list(found) + [float(w) for w in grid[vals == 0]]
-    for i in np.flatnonzero(np.sign(vals[:-1]) * np.sign(vals[1:]) < 0):
-        lo_i, hi_i = grid[i], grid[i + 1]
-        if not any(lo_i <= w <= hi_i for w in found):
-            extra.append(brentq(f, lo_i, hi_i, xtol=1e-14 * lo_i, rtol=1e-13))
-    return _dedupe(extra)
+def _near_one(loop: Loop, w: float) -> bool:
+    mag = abs(loop.resp(w))
+    return bool(mag > 0 and math.isfinite(mag) and abs(math.log(mag)) < 1e-6)
 
 
 class LoopPhase:
@@ -185,32 +221,31 @@ class LoopPhase:
 
 
 def phase_crossovers(loop: Loop, w0: float, lo: float, hi: float) -> list[float]:
-    """Every positive w where arg L(jw) = -180 deg (mod 360)."""
-    if not loop.delay:
-        n, d = _jw_poly(loop.num, w0), _jw_poly(loop.den, w0)
-        q = np.convolve(n, np.conj(d)).imag
-        cands = [x * w0 for x in _real_positive_roots(q)]
+    """Every positive w where arg L(jw) = -180 deg (mod 360).
 
-        def im(w: float) -> float:
-            v = loop.resp(w)
-            return v.imag / max(abs(v), 1e-300)
-
-        found = _dedupe([w for w in (_polish(im, w, lo / 10, hi * 10) for w in cands) if abs(im(w)) < 1e-6])
-        found = _scan_if_inconsistent(im, found, lo, hi)
-        return [w for w in found if loop.resp(w).real < 0]
-    hi = max(hi, 8 * math.pi / loop.delay)
-    n_lin = int(min(20_000, math.ceil(hi * loop.delay / (math.pi / 4)))) + 2
-    grid = np.unique(np.concatenate([np.geomspace(lo, hi, 400), np.linspace(lo, hi, n_lin)]))
+    The continuous phase (:class:`LoopPhase`) on :func:`frequency_grid`, with a delay also
+    on a linear grid of at most 45 deg of delay phase a step; each crossing of an odd
+    multiple of 180 deg is solved by Brent's method.
+    """
+    if loop.delay:
+        hi = max(hi, 8 * math.pi / loop.delay)
+        n_lin = int(min(20_000, math.ceil(hi * loop.delay / (math.pi / 4)))) + 2
+        grid = np.unique(np.concatenate([frequency_grid(loop, lo, hi), np.linspace(lo, hi, n_lin)]))
+    else:
+        grid = frequency_grid(loop, lo, hi)
     phase = LoopPhase(loop)
     turns = (phase.vec(grid) + np.pi) / (2 * np.pi)
     found: list[float] = []
-    for i in range(len(grid) - 1):
+    first = np.ceil(np.minimum(turns[:-1], turns[1:]))
+    last = np.floor(np.maximum(turns[:-1], turns[1:]))
+    for i in np.flatnonzero(last >= first):
         a, b = turns[i], turns[i + 1]
-        for m in range(math.ceil(min(a, b)), math.floor(max(a, b)) + 1):
+        for m in range(int(first[i]), int(last[i]) + 1):
             if m == a or m == b:
                 if m == a:
                     found.append(float(grid[i]))
                 continue
+
             def g(w: float, m: int = m) -> float:
                 return (phase.at(w) + math.pi) / (2 * math.pi) - m
             found.append(brentq(g, grid[i], grid[i + 1], xtol=1e-14 * grid[i], rtol=1e-13))

@@ -90,8 +90,11 @@ _SIDES = {1: "slow", -1: "fast", 0: "ok"}
 
 
 def _side(a: Attempt, req: Requirements) -> str:
-    """A measured design's settling-time verdict: ``slow``, ``fast``, ``ok`` or ``unstable``."""
+    """A measured design's settling-time verdict: ``slow``, ``fast``, ``ok``, ``unstable`` or
+    ``unmeasured`` (a stable loop whose settling time the evaluator could not measure)."""
     p = a.performance
+    if p is not None and p.stable and p.settling_time is None and p.unmeasured:
+        return "unmeasured"
     ts = p.settling_time if p is not None and p.stable else None
     if ts is None or not math.isfinite(ts):
         return "unstable"
@@ -117,7 +120,8 @@ def crossover_moves(attempts: Sequence[Attempt], req: Requirements, plant_stable
     """Each measured design's crossover and the move its settling time calls for (:func:`direction`)."""
     return [(a.parameter[0], direction(a.performance.settling_time if a.performance.stable else None,
                                        req, plant_stable))
-            for a in attempts if a.performance is not None and a.parameter]
+            for a in attempts if a.performance is not None and a.parameter
+            and not (a.performance.stable and a.performance.unmeasured)]
 
 
 def crossover_order(attempts: Sequence[Attempt], req: Requirements) -> str | None:

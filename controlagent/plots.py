@@ -21,7 +21,8 @@ from typing import Any, NamedTuple
 import numpy as np
 from matplotlib.figure import Figure
 
-from controlagent.analysis import SETTLING_BAND, Performance, closed_loop, step_response
+from controlagent.analysis import Performance, closed_loop, final_value, step_response
+from controlagent.response import SETTLING_BAND
 from controlagent.margins import Loop, LoopPhase
 from controlagent.loopshape import Controller
 from controlagent.outputs import prepare_dir, save_figure
@@ -134,51 +135,29 @@ def step_data(plant: Plant, controller: Controller, perf: Performance, req: Requ
               pade_order: int = 5, t: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
     """Closed-loop unit step response ``(t, y)``; an unstable loop's is drawn until it has clearly diverged.
 
-    A delayed loop is simulated with its exact delay (:mod:`controlagent.delayed`, the
-    simulation its time figures come from); the Padé model of ``pade_order`` only sizes
-    the horizon of an unstable one. Without ``t`` the horizon covers the settling time
-    and the required window (stable) or about five growth time constants (unstable).
+    The samples come from the evaluator's own routine (:mod:`controlagent.response`, the
+    exact delay included); the Padé model of ``pade_order`` only sizes the horizon of an
+    unstable loop. Without ``t`` the horizon covers the settling time and the required
+    window (stable) or about five growth time constants (unstable).
     """
-    resp = step_response(plant, controller, pade_order)
-    num, char, _ = closed_loop(plant, controller, pade_order)
     if t is None:
         if perf.stable:
             ts = perf.settling_time or 0.0
             t_end = max(ts * 1.6, (req.settling_time_max * 1.2) if req else 0.0, 1e-9)
             t = np.linspace(0, t_end if t_end > 1e-9 else 10.0, 2000)
         else:
+            num, char, _ = closed_loop(plant, controller, pade_order)
             poles = np.roots(char) if len(char) > 1 else np.array([])
             grow = max((p.real for p in poles), default=0.0)
             freq = max((abs(p.imag) for p in poles), default=1.0) or 1.0
             t_end = 5.0 / grow if grow > 1e-9 else 20 * math.pi / freq
             t = np.linspace(0, min(max(t_end, 1e-6), 1e6), 2000)
     t = np.asarray(t, float)
-    if plant.delay > 0:
-        exact = _exact_delayed(plant, controller, float(t[-1]))
-        if exact is not None:
-            return t, np.interp(t, *exact)
-    if resp is not None:
-        return t, np.asarray(resp(t), float)
-    from scipy import signal
-
-    _, y = signal.step((num, char), T=t)
-    return t, np.asarray(y, float)
-
-
-def _exact_delayed(plant: Plant, controller: Controller, t_end: float) -> tuple[np.ndarray, np.ndarray] | None:
-    """The exact-delay step response up to ``t_end`` (at most 20,000 delay intervals), or None."""
-    from controlagent.delayed import simulate
-
-    blocks = int(min(20_000, math.ceil(t_end / plant.delay) + 1))
-    try:
-        ts, ys = simulate(np.asarray(plant.num, float), np.asarray(plant.den, float), np.asarray(controller.num, float),
-                          np.asarray(controller.den, float), plant.delay, blocks, 40)
-    except (ValueError, np.linalg.LinAlgError, ArithmeticError):
-        return None
-    if not np.all(np.isfinite(ys)):
-        keep = np.isfinite(ys)
-        ts, ys = ts[keep], ys[keep]
-    return (ts, ys) if ts.size > 1 else None
+    resp = step_response(plant, controller, pade_order, t_end=max(float(t[-1]), 1e-12))
+    if resp is None:
+        raise ValueError("the loop is ill-posed: it has no step response")
+    keep = np.isfinite(resp.y)
+    return t, np.interp(t, resp.t[keep], resp.y[keep])
 
 
 def step_figure(plant: Plant, controller: Controller, perf: Performance, req: Requirements | None = None,
@@ -205,8 +184,7 @@ def step_figure(plant: Plant, controller: Controller, perf: Performance, req: Re
         title += ": FAIL (unstable)"
         title_color = FAIL_COLOR
     else:
-        resp = step_response(plant, controller, pade_order)
-        y_ss = float(resp.final_value) if resp is not None else float(y[-1]) if y is not None else 1.0
+        y_ss = final_value(plant, controller)
         ax.plot(t, y, color="tab:blue", label=label)
         ax.axhspan(y_ss * (1 - SETTLING_BAND), y_ss * (1 + SETTLING_BAND), color=PASS_COLOR, alpha=0.15,
                    label="±2% band")

@@ -158,22 +158,3 @@ def pade(delay: float, order: int) -> tuple[np.ndarray, np.ndarray]:
     num = np.array([c[k] * (-delay) ** k for k in range(order, -1, -1)])
     den = np.array([c[k] * delay ** k for k in range(order, -1, -1)])
     return num / den[0], den / den[0]
-
-
-def separate_poles(poles: np.ndarray, rel: float = 1e-6) -> np.ndarray | None:
-    """Split (nearly) repeated poles by relative steps of ``rel``, keeping conjugate pairs.
-
-    A repeated pole makes the modal expansion singular; moving it by 1e-6 of its size
-    changes the response by about that fraction, far below the 2% band. Returns None
-    when no two poles are that close.
-    """
-    gaps = np.abs(poles[:, None] - poles[None, :])
-    np.fill_diagonal(gaps, np.inf)
-    if np.all(gaps >= rel * np.maximum(np.abs(poles)[:, None], 1e-12)):
-        return None
-    upper = [p for p in poles if p.imag >= 0]
-    out: list[complex] = []
-    for p in upper:
-        k = sum(1 for q in out if abs(q - p) < rel * max(abs(p), 1e-12))
-        out.append(complex(p) * (1 + rel * k) if k else complex(p))
-    return np.array(out + [q.conjugate() for q in out if q.imag > 0])

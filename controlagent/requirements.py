@@ -183,7 +183,10 @@ def assess(perf: Performance, req: Requirements) -> Assessment:
                                     f"PM {pm:.4g} short of >= {pm_min:g} deg")
     ts, lo, hi = perf.settling_time, req.settling_time_min, req.settling_time_max
     window = f"in [{lo:g}, {hi:g}] s"
-    if ts is None:
+    if ts is None and perf.stable and perf.unmeasured:
+        v["settling_time"] = Verdict(False, None, window, f"The settling time is unknown: {perf.unmeasured}.",
+                                     "Ts unknown")
+    elif ts is None:
         v["settling_time"] = Verdict(False, None, window, "The response never settles, so the settling-time window "
                                      "cannot be met.", "never settles")
     elif ts > hi:

@@ -10,8 +10,8 @@ from hypothesis import given, strategies as st
 from scipy.integrate import solve_ivp
 from scipy.signal import tf2ss
 
-from controlagent.analysis import (evaluate, pade, settling_time_of, simulate_delayed_step,
-                                   step_response)
+from controlagent.analysis import evaluate, pade
+from reference import expm_step, grid_figures, rk4_step
 from controlagent.loopshape import Controller, loop_shaping
 from controlagent.plant import Plant, parse_plant
 
@@ -26,7 +26,7 @@ def dense_settling(plant: Plant, k: Controller, t_end: float, n: int = 1_000_001
                     rtol=1e-12, atol=1e-14, dense_output=True)
     t = np.linspace(0, t_end, n)
     y = (c @ sol.sol(t))[0] + d[0, 0]
-    return settling_time_of(t, y, float(np.polyval(num, 0) / np.polyval(den, 0)))
+    return grid_figures(t, y, float(np.polyval(num, 0) / np.polyval(den, 0)))["settling_time"]
 
 
 # ----------------------------------------------------------------------------- closed forms
@@ -196,18 +196,19 @@ def test_pade_step_vs_exact_delayed_simulation(order, tol):
     """Padé-5 is within 0.5% of an exact delayed simulation in Ts and 3% of y(t) (the gap
     sits just after the dead time, which no rational model reproduces); Padé-1 is worse.
     The evaluator's own figure comes from the exact delay whatever the order."""
-    from controlagent.analysis import step_metrics
-
     g = parse_plant("2*exp(-0.5s)/(s+1)")
     k = loop_shaping(g, 0.9, 1.5)
     perf = evaluate(g, k, pade_order=order)
-    resp = step_response(g, k, order)
-    ts_pade = step_metrics(resp)["settling_time"]
-    t, y = simulate_delayed_step(g, k, t_end=8 * ts_pade, steps_per_delay=400)
-    ts_exact = settling_time_of(t, y, 1.0)
+    t, y = rk4_step(g.num, g.den, k.num, k.den, g.delay, 8 * perf.settling_time, 0.5 / 400)
+    ts_exact = grid_figures(t, y, 1.0)["settling_time"]
+    pn, pd = pade(g.delay, order)
+    num = np.convolve(np.convolve(g.num, k.num), pn)
+    den = np.polyadd(np.convolve(np.convolve(g.den, k.den), pd), num)
+    tp, yp = expm_step(num, den, float(t[-1]), t.size)
+    ts_pade = grid_figures(tp, yp, 1.0)["settling_time"]
     gap = abs(ts_pade - ts_exact) / ts_exact
     assert perf.time_model == "exact" and perf.settling_time == pytest.approx(ts_exact, rel=2e-3)
-    curve_gap = float(np.max(np.abs(resp(t) - y)))
+    curve_gap = float(np.max(np.abs(yp - y)))
     print(f"Padé-{order}: Ts {ts_pade:.4f} vs exact {ts_exact:.4f} ({gap:.2%}), max |dy| {curve_gap:.4f}")
     assert gap < tol
     if order == 5:
