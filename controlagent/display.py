@@ -14,11 +14,16 @@ from typing import Any, Sequence
 from controlagent.plant import AGENT_CLASSES
 
 
-def short(x: Any, digits: int = 4) -> str:
-    """A number in ``digits`` significant digits (``inf``, ``-`` for None).
+def short(x: Any, digits: int = 4, unit: str = "") -> str:
+    """A number in ``digits`` significant digits, with ``unit`` after a finite one (the one formatter of outputs).
+
+    None is ``-``, a bool ``yes``/``no``, an infinite number ``inf`` (``-inf``) without
+    the unit; anything else shows as ``str``.
 
     >>> short(71.53999999), short(None), short(float("inf")), short(3)
     ('71.54', '-', 'inf', '3')
+    >>> short(71.53999999, unit=" deg"), short(float("inf"), unit=" dB"), short(True)
+    ('71.54 deg', 'inf', 'yes')
     """
     if x is None:
         return "-"
@@ -27,7 +32,7 @@ def short(x: Any, digits: int = 4) -> str:
     if isinstance(x, (int, float)) and not math.isfinite(x):
         return "inf" if x > 0 else ("-inf" if x < 0 else "nan")
     if isinstance(x, (int, float)):
-        return f"{x:.{digits}g}"
+        return f"{x:.{digits}g}{unit}"
     return str(x)
 
 
@@ -85,10 +90,24 @@ def _md_table(header: Sequence[str], rows: Sequence[Sequence[str]]) -> str:
     return "\n".join(lines)
 
 
-def _verdict_rows(perf: Any, verdicts: dict[str, Any]) -> list[tuple[str, str, str, str]]:
-    from controlagent.report import metric_rows
-
-    return metric_rows(perf, verdicts)
+def metric_rows(perf: Any, verdicts: dict[str, Any]) -> list[tuple[str, str, str, str]]:
+    """(metric, measured, required, PASS/FAIL or empty) per measured figure, 4 significant digits."""
+    rows = [
+        ("stable", short(perf.stable), "stability"),
+        ("phase margin", short(perf.phase_margin, unit=" deg"), "phase_margin"),
+        ("gain margin", short(perf.gain_margin, unit=" dB"), "gain_margin"),
+        ("gain crossover", short(perf.gain_crossover, unit=" rad/s"), None),
+        ("phase crossover", short(perf.phase_crossover, unit=" rad/s"), None),
+        ("settling time (2%)", short(perf.settling_time, unit=" s"), "settling_time"),
+        ("overshoot", short(perf.overshoot, unit=" %"), "overshoot"),
+        ("rise time (10-90%)", short(perf.rise_time, unit=" s"), None),
+        ("steady-state error", short(perf.steadystate_error), "steadystate_error"),
+    ]
+    out = []
+    for label, value, key in rows:
+        v = verdicts.get(key) if key else None
+        out.append((label, value, v.required if v else "", ("PASS" if v.ok else "FAIL") if v else ""))
+    return out
 
 
 VERDICT_HEADER = ("metric", "measured", "required", "verdict")
@@ -115,7 +134,7 @@ def _design_parts(d: Any) -> dict[str, Any]:
     return {"outcome": outcome, "reason": d.reason, "facts": facts,
             "controller": str(d.controller) if d.controller is not None else None,
             "knobs": knobs(d.controller.params) if d.controller is not None else [],
-            "verdicts": _verdict_rows(d.metrics, d.verdicts) if d.metrics is not None else [],
+            "verdicts": metric_rows(d.metrics, d.verdicts) if d.metrics is not None else [],
             "iterations": iteration_rows(attempts, names)}
 
 
@@ -172,7 +191,7 @@ def _evaluation_parts(e: Any) -> dict[str, Any]:
     if e.requirements is not None:
         facts.append(f"requirements: {e.requirements.describe()}")
     return {"outcome": outcome, "facts": facts, "controller": str(e.controller), "knobs": knobs(e.controller.params),
-            "verdicts": _verdict_rows(e.metrics, e.verdicts),
+            "verdicts": metric_rows(e.metrics, e.verdicts),
             "notes": list(e.metrics.notes)}
 
 

@@ -2,45 +2,15 @@
 
 from __future__ import annotations
 
-import math
 from pathlib import Path
 from typing import Any
 
 from controlagent.agents.loop import DesignResult
 from controlagent.agents.router import Route
+from controlagent.display import metric_rows
 from controlagent.memory import describe_attempt
 from controlagent.plant import AGENT_CLASSES, Plant
 from controlagent.requirements import Requirements, Verdict
-
-
-def _fmt(x: Any, unit: str = "", digits: int = 4) -> str:
-    if x is None:
-        return "-"
-    if isinstance(x, bool):
-        return "yes" if x else "no"
-    if isinstance(x, float) and math.isinf(x):
-        return "inf"
-    return f"{x:.{digits}g}{unit}"
-
-
-def metric_rows(perf: Any, verdicts: dict[str, Verdict]) -> list[tuple[str, str, str, str]]:
-    """(metric, measured, required, PASS/FAIL or empty) per measured figure, 4 significant digits."""
-    rows = [
-        ("stable", _fmt(perf.stable), "stability"),
-        ("phase margin", _fmt(perf.phase_margin, " deg"), "phase_margin"),
-        ("gain margin", _fmt(perf.gain_margin, " dB"), "gain_margin"),
-        ("gain crossover", _fmt(perf.gain_crossover, " rad/s"), None),
-        ("phase crossover", _fmt(perf.phase_crossover, " rad/s"), None),
-        ("settling time (2%)", _fmt(perf.settling_time, " s"), "settling_time"),
-        ("overshoot", _fmt(perf.overshoot, " %"), "overshoot"),
-        ("rise time (10-90%)", _fmt(perf.rise_time, " s"), None),
-        ("steady-state error", _fmt(perf.steadystate_error), "steadystate_error"),
-    ]
-    out = []
-    for label, value, key in rows:
-        v = verdicts.get(key) if key else None
-        out.append((label, value, v.required if v else "", ("PASS" if v.ok else "FAIL") if v else ""))
-    return out
 
 
 def metrics_table(perf: Any, verdicts: dict[str, Verdict]) -> str:
