@@ -1,8 +1,9 @@
 """Training prompts rendered and tokenized exactly as the llama.cpp backend does at inference.
 
 The chat template, BOS/EOS texts and tokenizer all come from the same GGUF through
-llama.cpp (vocabulary only, no weights), with the same code path
-(:class:`controlagent.llm.templates.ChatTemplate`) as
+llama.cpp (vocabulary only, no weights), with the same code
+(:func:`controlagent.llm.templates.model_template` and
+:func:`~controlagent.llm.templates.prompt_tokens`) as
 :class:`controlagent.llm.llamacpp.LlamaCppBackend`, so the prompt a fine-tuned model
 learns on is byte-identical to the one it is later asked with.
 """
@@ -12,7 +13,7 @@ from __future__ import annotations
 from collections.abc import Mapping, Sequence
 from typing import Any
 
-from controlagent.llm.templates import ChatTemplate
+from controlagent.llm.templates import model_template, prompt_tokens, token_text
 from controlagent.models import ResolvedModel, resolve_model
 
 
@@ -30,25 +31,16 @@ class PromptRenderer:
             raise ValueError(f"{self.model.name!r} has no chat template")
         self.bos_id = self.llama.token_bos()
         self.eos_id = self.llama.token_eos()
-        bos, eos = (self._text(t) for t in (self.bos_id, self.eos_id))
-        self.eos_text = eos
-        self.template = ChatTemplate(source, bos_token=bos, eos_token=eos)
-
-    def _text(self, token: int) -> str:
-        if token < 0:
-            return ""
-        return self.llama.detokenize([token], special=True).decode("utf-8", errors="replace")
+        self.eos_text = token_text(self.llama, self.eos_id)
+        self.template = model_template(self.llama, source)
 
     def render(self, messages: Sequence[Mapping[str, Any]]) -> str:
         """The prompt for `messages` (system/user turns), ending with the assistant prefix."""
         return self.template.render([{"role": m["role"], "content": m["content"]} for m in messages])
 
     def prompt_tokens(self, prompt: str) -> list[int]:
-        """As ``_LoadedModel.tokens``: one BOS when the model wants one, special tokens parsed."""
-        tokens = self.llama.tokenize(prompt.encode("utf-8"), add_bos=True, special=True)
-        if len(tokens) > 1 and tokens[0] == tokens[1] == self.bos_id:
-            tokens = tokens[1:]
-        return tokens
+        """The prompt's tokens exactly as the llama.cpp backend reads them (:func:`~controlagent.llm.templates.prompt_tokens`)."""
+        return prompt_tokens(self.llama, prompt)
 
     def answer_tokens(self, answer: str) -> list[int]:
         """The tokens the model should generate: the answer, then end-of-turn (EOS)."""

@@ -22,7 +22,7 @@ from controlagent.llm.errors import BackendError, SchemaError
 from controlagent.llm.grammar import schema_to_gbnf
 from controlagent.llm.runtime import free_cores, import_llama_cpp, model_loading
 from controlagent.llm.schema import JsonSchema
-from controlagent.llm.templates import ChatTemplate
+from controlagent.llm.templates import model_template, prompt_tokens, token_text
 from controlagent.config import check_adapter_scale
 from controlagent.models import (
     ModelError,
@@ -71,23 +71,14 @@ class _LoadedModel:
                 f"{label} has no chat template in its GGUF metadata; register it with "
                 "`controlagent models add NAME PATH --chat-template FILE`"
             )
-        self.bos_id = self.llama.token_bos()
-        bos, eos = (self._token_text(t) for t in (self.bos_id, self.llama.token_eos()))
-        self.template = ChatTemplate(source, bos_token=bos, eos_token=eos)
+        self.template = model_template(self.llama, source)
+        eos = token_text(self.llama, self.llama.token_eos())
         self.stop = [s for s in dict.fromkeys((*stop, eos)) if s]
         self._grammars: dict[str, Any] = {}
 
-    def _token_text(self, token: int) -> str:
-        if token < 0:
-            return ""
-        return self.llama.detokenize([token], special=True).decode("utf-8", errors="replace")
-
     def tokens(self, prompt: str) -> list[int]:
-        """Tokenize a rendered prompt, with one BOS when the model wants one."""
-        tokens = self.llama.tokenize(prompt.encode("utf-8"), add_bos=True, special=True)
-        if len(tokens) > 1 and tokens[0] == tokens[1] == self.bos_id:
-            tokens = tokens[1:]
-        return tokens
+        """Tokenize a rendered prompt, with one BOS when the model wants one (:func:`prompt_tokens`)."""
+        return prompt_tokens(self.llama, prompt)
 
     def grammar(self, schema: JsonSchema) -> Any:
         """The ``LlamaGrammar`` for `schema`, checked once by llama.cpp's own parser.

@@ -6,11 +6,17 @@ raise (no system role), and some silently drop it (llama-cpp-python's built-in
 every message's text made it into the prompt. When the template raises or drops a
 message, the system text is folded into the first user turn and the prompt rendered
 again; when content is still missing, rendering fails loudly.
+
+It is also the one home of what must match between training and inference on a GGUF
+model: the template bound to the model's BOS/EOS texts (:func:`model_template`) and
+the tokens of a rendered prompt (:func:`prompt_tokens`). The llama.cpp backend and the
+fine-tuning kit's :class:`~controlagent.finetune.prompt.PromptRenderer` both call them.
 """
 
 from __future__ import annotations
 
 from collections.abc import Sequence
+from typing import Any
 
 from controlagent.llm.base import Message
 from controlagent.llm.errors import LLMError
@@ -77,3 +83,28 @@ def fold_system(messages: Sequence[Message]) -> list[Message]:
             rest[index] = Message(role="user", content=f"{system}\n\n{message['content']}")
             return rest
     return [Message(role="user", content=system), *rest]
+
+
+def token_text(llama: Any, token: int) -> str:
+    """The text of one special token of a loaded ``Llama`` (``""`` for a token id below 0: none)."""
+    if token < 0:
+        return ""
+    return llama.detokenize([token], special=True).decode("utf-8", errors="replace")
+
+
+def model_template(llama: Any, source: str) -> ChatTemplate:
+    """The chat template `source` bound to the BOS and EOS texts of a loaded ``Llama``."""
+    bos, eos = (token_text(llama, t) for t in (llama.token_bos(), llama.token_eos()))
+    return ChatTemplate(source, bos_token=bos, eos_token=eos)
+
+
+def prompt_tokens(llama: Any, prompt: str) -> list[int]:
+    """The tokens of a rendered prompt: special tokens parsed, one BOS when the model wants one.
+
+    A template that writes the BOS text itself and a tokenizer that adds one would give
+    two; the second is dropped. Training and inference tokenize prompts only here.
+    """
+    tokens = llama.tokenize(prompt.encode("utf-8"), add_bos=True, special=True)
+    if len(tokens) > 1 and tokens[0] == tokens[1] == llama.token_bos():
+        tokens = tokens[1:]
+    return tokens
