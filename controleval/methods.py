@@ -3,7 +3,9 @@
 * ``controlagent``: the design loop with a language model (any backend, model, adapter);
 * ``expert``: the rule-based expert engineer through the same loop (no LLM);
 * ``stepwise``, ``hand-rule``: the paper-protocol teacher and the crude floor
-  (:mod:`controlagent.agents.rules`), through the same loop;
+  (:mod:`controlagent.agents.rules`), through the same loop; these three are the rule
+  backends of the one registry (:func:`controlagent.llm.factory.register_backend`), and
+  each is a method of its own here;
 * ``no-iteration``, ``no-instruction``, ``no-python``, ``no-feedback``: the paper's
   ablations, i.e. the loop with one :class:`~controlagent.agents.loop.LoopOptions` switch off;
 * ``zero-shot``, ``zero-shot-cot``, ``few-shot``, ``few-shot-cot``: one LLM call that must
@@ -35,6 +37,7 @@ from controlagent.analysis import evaluate
 from controlagent.errors import ControlAgentError
 from controlagent.limits import MAX_ITERATIONS
 from controlagent.llm.base import check_sampling
+from controlagent.llm.factory import backend_info
 from controlagent.memory import Attempt
 from controlagent.protocols import ASSISTED, BY_NAME, DEFAULT, NO_LLM, PAPER, check_protocol
 from controlagent.requirements import assess
@@ -75,11 +78,9 @@ PAPER_ONLY = (PAPER.name,)
 
 METHODS: dict[str, Method] = {m.name: m for m in (
     Method("controlagent", "loop", "iterative agent loop with a language model"),
-    Method("expert", "loop", "the rule-based expert engineer through the same loop", llm=False, proposer="expert"),
-    Method("stepwise", "loop", "the paper-protocol teacher: steps a small model can compute", llm=False,
-           proposer="stepwise", protocols=PAPER_ONLY),
-    Method("hand-rule", "loop", "the crude floor: 4/Ts, fixed shape, one significant digit", llm=False,
-           proposer="hand-rule", protocols=PAPER_ONLY),
+    *(Method(name, "loop", backend_info(name).summary, llm=False, proposer=name,
+             protocols=tuple(sorted(kind.protocols, key=lambda p: p != DEFAULT.name)))  # the default protocol first
+      for name, kind in PROPOSERS.items() if kind.rule),  # the registered rules: expert, stepwise, hand-rule
     Method("no-iteration", "loop", "agent loop stopped after its first design", LoopOptions(iterate=False)),
     Method("no-instruction", "loop", "agent loop without the design instruction", LoopOptions(instruction=False)),
     Method("no-python", "loop", "agent loop where the LLM computes K(s) itself", LoopOptions(python_agent=False)),

@@ -183,6 +183,24 @@ def test_evaluate_pins_blas_only_while_it_runs():
 
 # --------------------------------------------------------------------------- one factory, one CLI
 
+def test_a_rule_registered_as_plugins_register_designs_through_the_same_factory():
+    from controlagent.agents.rules import stepwise
+    from controlagent.llm.factory import _BACKENDS, BackendInfo, register_backend
+
+    register_backend("stepwise-again", stepwise, info=BackendInfo(frozenset({"perturb"}), rule=True,
+                                                                   protocols=("paper",)))
+    try:
+        kind = proposer_kind("stepwise-again")
+        assert not kind.llm and kind.protocols == ("paper",) and "stepwise-again" not in PROPOSERS
+        d = ca.design("1/(s+1)", pm=45, ts=(1, 5), backend="stepwise-again")
+        same = ca.design("1/(s+1)", pm=45, ts=(1, 5), backend="stepwise")
+        assert d.protocol == "paper" and d.success == same.success and d.controller.params == same.controller.params
+        with pytest.raises(ConfigError, match="runs only in the paper protocol"):
+            ca.design("1/(s+1)", pm=45, ts=(1, 5), backend="stepwise-again", protocol="assisted")
+    finally:
+        _BACKENDS.pop("stepwise-again", None)
+
+
 def test_every_proposer_kind_is_built_by_the_factory_and_refuses_what_it_cannot_use():
     assert set(PROPOSERS) == {"llamacpp", "openai", "expert", "stepwise", "hand-rule"}
     with pytest.raises(ConfigError, match="backend 'expert' cannot use --model, --adapter; drop them"):

@@ -11,7 +11,7 @@ import pytest
 
 from controlagent.config import ConfigError, LLMConfig, cache_dir, config_dir, config_file, load_config
 from controlagent.llm import ChatBackend, ChatRequest, Completion, make_backend, register_backend
-from controlagent.llm.factory import _BACKENDS, available_backends
+from controlagent.llm.factory import _BACKENDS, available_backends, backend_info
 from controlagent.llm.openai_http import OpenAIHttpBackend
 
 
@@ -119,6 +119,14 @@ def test_plugins_register_by_name(isolated_home: Path) -> None:
             register_backend("echo-test", lambda config, trace: EchoBackend(config))
     finally:
         _BACKENDS.pop("echo-test", None)
+
+
+def test_the_rules_are_backends_of_the_one_registry(isolated_home: Path) -> None:
+    assert {"llamacpp", "openai", "expert", "stepwise", "hand-rule"} <= set(available_backends())
+    assert backend_info("stepwise").rule and backend_info("hand-rule").protocols == ("paper",)
+    assert not backend_info("openai").rule and backend_info("openai").remote
+    with pytest.raises(ConfigError, match="'expert' is a rule with no language model"):
+        make_backend("expert")
 
 
 def test_help_and_listing_do_not_import_llama_cpp(isolated_home: Path) -> None:

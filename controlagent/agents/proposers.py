@@ -1,18 +1,18 @@
 """Who answers a design prompt: a chat backend (any LLM) or a rule-based engineer.
 
-Every kind of proposer is a :class:`ProposerKind` in :data:`PROPOSERS`, built by one
+Every kind of proposer is a :class:`ProposerKind`, read from the one registry of
+backends (:func:`controlagent.llm.factory.register_backend`, where the rule-based
+engineers are registered beside the chat backends and plugins), and built by one
 factory, :func:`make_proposer`; the CLI, the library API and the benchmark all go
 through it (by :func:`protocol_proposer`, which adds the protocol's checks and adapter),
 so no caller knows a proposer by name. A kind lists the options it uses and
-refuses the others, so a flag is never silently ignored. Chat backends registered with
-:func:`controlagent.llm.factory.register_backend` (or by entry point) but not listed
-here are built as chat proposers that take every option.
+refuses the others, so a flag is never silently ignored. :data:`PROPOSERS` holds the
+kinds of the built-in backends; a plugin's kind is read from the registry when named.
 """
 
 from __future__ import annotations
 
 import hashlib
-import importlib
 import json
 import math
 import random
@@ -24,7 +24,9 @@ from typing import Any
 from controlagent.agents.loop import Answer, DesignContext, LoopOptions
 from controlagent.agents.specs import OMEGA_L
 from controlagent.config import ConfigError, load_config
-from controlagent.protocols import NAMES, PAPER, check_protocol
+from controlagent.llm.factory import (BUILTIN, BackendInfo, available_backends, backend_info, backend_target, make_backend,
+                                      registered)
+from controlagent.protocols import NAMES, check_protocol
 
 
 class ChatProposer:
@@ -50,21 +52,13 @@ class ChatProposer:
         self.chat_backend.close()
 
 
-#: The protocols each rule runs in: the expert in both, the others are paper-protocol rules.
-RULE_PROTOCOLS: dict[str, tuple[str, ...]] = {"expert": NAMES, "stepwise": (PAPER.name,), "hand-rule": (PAPER.name,)}
+def rules() -> list[str]:
+    """The names of the registered rule backends, in the order of registration.
 
-#: Rule proposers by name: the module and function that answer (imported late: the expert is heavy).
-RULES: dict[str, tuple[str, str]] = {
-    "expert": ("controlagent.agents.expert", "propose"),
-    "stepwise": ("controlagent.agents.rules", "stepwise"),
-    "hand-rule": ("controlagent.agents.rules", "hand_rule"),
-}
-
-
-def _rule(name: str) -> Callable[..., Any]:
-    """The function behind the rule proposer ``name`` (one of :data:`RULES`)."""
-    module, function = RULES[name]
-    return getattr(importlib.import_module(module), function)
+    >>> rules()
+    ['expert', 'stepwise', 'hand-rule']
+    """
+    return [name for name, info in registered().items() if info.rule]
 
 
 class RuleProposer:
@@ -80,8 +74,8 @@ class RuleProposer:
     samples = False  # a pure function of the prompt's facts: asking again repeats the answer
 
     def __init__(self, rule: str = "expert", perturb: float = 0.0, seed: int = 0):
-        if rule not in RULES:
-            raise ValueError(f"unknown rule {rule!r}; choose one of {', '.join(RULES)}")
+        if rule not in rules():
+            raise ValueError(f"unknown rule {rule!r}; choose one of {', '.join(rules())}")
         if not 0.0 <= perturb <= 1.0:
             raise ValueError(f"perturb must be in [0, 1], got {perturb}")
         self.rule = rule
@@ -110,7 +104,7 @@ class RuleProposer:
                                                        context.attempts)
             design, parameter = f"Row {label(pick)}: {rows[pick].rule}.", rows[pick].parameter
         else:
-            p = _rule(self.rule)(spec.number, context.plant, context.requirements, context.attempts)
+            p = backend_target(self.rule)(spec.number, context.plant, context.requirements, context.attempts)
             design, parameter = p.design, p.parameter
         if self.perturb and not context.attempts:
             rng = self._rng(context)
@@ -148,6 +142,8 @@ class ProposerKind:
         network); otherwise each worker is a process of its own.
     remote : bool
         It talks to a server at ``base_url`` (checked, and stored masked, before a run).
+    rule : bool
+        It answers by rule, with no language model.
     """
 
     name: str
@@ -158,11 +154,12 @@ class ProposerKind:
     protocols: tuple[str, ...] = NAMES
     threads: bool = False
     remote: bool = False
+    rule: bool = False
 
     @property
     def llm(self) -> bool:
         """It answers with a language model (a rule set does not)."""
-        return self.name not in RULES
+        return not self.rule
 
 
 def _build_rule(name: str, seed: int, perturb: float | None = None) -> RuleProposer:
@@ -170,20 +167,19 @@ def _build_rule(name: str, seed: int, perturb: float | None = None) -> RulePropo
 
 
 def _build_chat(name: str, seed: int, **options: Any) -> ChatProposer:
-    from controlagent.llm.factory import make_backend
-
     return ChatProposer(make_backend(name, **options), options.get("adapter"))
 
 
-_ALL = frozenset({"model", "adapter", "base_url", "api_key_env", "n_threads"})
+def _kind(name: str, info: BackendInfo) -> ProposerKind:
+    """The proposer kind of a registered backend."""
+    if info.rule:
+        return ProposerKind(name, info.options, info.local, RuleProposer(name).model, _build_rule, info.protocols,
+                            info.threads, info.remote, rule=True)
+    return ProposerKind(name, info.options, info.local, None, _build_chat, info.protocols, info.threads, info.remote)
 
-PROPOSERS: dict[str, ProposerKind] = {k.name: k for k in (
-    ProposerKind("llamacpp", frozenset({"model", "adapter", "n_threads"}), True, None, _build_chat),
-    ProposerKind("openai", frozenset({"model", "base_url", "api_key_env"}), False, None, _build_chat, threads=True,
-                 remote=True),
-    *(ProposerKind(name, frozenset({"perturb"}), False, RuleProposer(name).model, _build_rule, RULE_PROTOCOLS[name])
-      for name in RULES),
-)}
+
+#: The kinds of the built-in backends (the chat backends, then the rules), by name.
+PROPOSERS: dict[str, ProposerKind] = {name: _kind(name, backend_info(name)) for name in BUILTIN}
 
 
 def check_kind_protocol(kind: ProposerKind, protocol: str) -> None:
@@ -208,12 +204,10 @@ def proposer_kind(backend: str | None = None) -> ProposerKind:
     name = (backend or load_config().backend).lower()
     if name in PROPOSERS:
         return PROPOSERS[name]
-    from controlagent.llm.factory import available_backends
-
     if name not in available_backends():
         known = sorted(set(PROPOSERS) | set(available_backends()))
         raise ConfigError(f"unknown backend {name!r}; available: {', '.join(known)}")
-    return ProposerKind(name, _ALL, False, None, _build_chat)
+    return _kind(name, backend_info(name))
 
 
 def make_proposer(backend: str | None = None, *, seed: int = 0, on_load: Callable[[str], None] | None = None,

@@ -1,14 +1,20 @@
-"""Make a chat backend by name: ``make_backend(backend="llamacpp", model=...)``.
+"""Make a chat backend by name: ``make_backend(backend="llamacpp", model=...)``; the one registry of backends.
 
 Backends are a small plugin registry mapping a name to a constructor that takes an
 :class:`~controlagent.config.LLMConfig` (and a trace sink) and returns a
-:class:`~controlagent.llm.base.ChatBackend`. The built-in ones are registered as
+:class:`~controlagent.llm.base.ChatBackend`, with a :class:`BackendInfo` saying which
+options it takes and where it runs. The built-in ones are registered as
 ``"module:function"`` strings so that nothing heavy is imported until a backend is
 made. Other packages register theirs at import time, without this package importing
 them::
 
     from controlagent.llm.factory import register_backend
-    register_backend("expert", make_expert_backend)
+    register_backend("my-server", make_my_backend)
+
+The rule-based engineers (``expert``, ``stepwise``, ``hand-rule``) are registered here
+too, with ``BackendInfo(rule=True)``: their target is the rule function that answers a
+design step, ``(agent, plant, requirements, history) -> Proposal``, which
+:mod:`controlagent.agents.proposers` wraps; they make no chat backend.
 
 Installed distributions may also advertise backends through the entry-point group
 ``controlagent.backends`` (name = ``"module:function"``), found on first lookup of an
@@ -19,24 +25,63 @@ from __future__ import annotations
 
 import importlib
 from collections.abc import Callable
+from dataclasses import dataclass
 from importlib.metadata import entry_points
 from typing import Any
 
 from controlagent.config import ConfigError, LLMConfig, load_config
 from controlagent.llm.base import ChatBackend, TraceSink
-from controlagent.protocols import DEFAULT, get as get_protocol
+from controlagent.protocols import DEFAULT, NAMES, PAPER, get as get_protocol
 
 BackendConstructor = Callable[[LLMConfig, TraceSink | None], ChatBackend]
 ENTRY_POINT_GROUP = "controlagent.backends"
 
-_BACKENDS: dict[str, BackendConstructor | str] = {
-    "llamacpp": "controlagent.llm.llamacpp:from_config",
-    "openai": "controlagent.llm.openai_http:from_config",
-}
+#: The options a design may pass to a backend (``perturb`` only to a rule: its teacher's off-target starts).
+CHAT_OPTIONS = frozenset({"model", "adapter", "base_url", "api_key_env", "n_threads"})
+
+
+@dataclass(frozen=True)
+class BackendInfo:
+    """What the registry knows of a backend besides its constructor.
+
+    Attributes
+    ----------
+    options : frozenset of str
+        The options it uses, of ``model``, ``adapter``, ``base_url``, ``api_key_env``,
+        ``n_threads`` and ``perturb``; any other one given is refused. A plugin takes
+        every chat option.
+    local : bool
+        It loads a model into this process.
+    threads : bool
+        Parallel workers may share one process as threads (an HTTP client waits on the
+        network); otherwise each worker is a process of its own.
+    remote : bool
+        It talks to a server at ``base_url``.
+    rule : bool
+        It answers by rule with no language model; its target is the rule function.
+    protocols : tuple of str
+        The protocols it runs in.
+    summary : str
+        One line on what it is (the benchmark lists the rules as methods with it).
+    """
+
+    options: frozenset[str] = CHAT_OPTIONS
+    local: bool = False
+    threads: bool = False
+    remote: bool = False
+    rule: bool = False
+    protocols: tuple[str, ...] = NAMES
+    summary: str = ""
+
+
+_RULE_OPTIONS = frozenset({"perturb"})
+_BACKENDS: dict[str, BackendConstructor | str] = {}
+_INFO: dict[str, BackendInfo] = {}
 _entry_points_loaded = False
 
 
-def register_backend(name: str, constructor: BackendConstructor | str, *, replace: bool = False) -> None:
+def register_backend(name: str, constructor: BackendConstructor | str, *, replace: bool = False,
+                     info: BackendInfo | None = None) -> None:
     """Make `constructor` available as ``--backend NAME``.
 
     Parameters
@@ -45,13 +90,31 @@ def register_backend(name: str, constructor: BackendConstructor | str, *, replac
         The backend name.
     constructor
         A callable ``(config, trace) -> ChatBackend``, or its ``"module:function"`` path
-        (imported on first use).
+        (imported on first use); for a rule (``info.rule``), the rule function.
     replace
         Allow replacing an already registered name.
+    info
+        Its options, protocols and kind; default: a chat backend taking every chat option.
     """
     if name in _BACKENDS and not replace and _BACKENDS[name] is not constructor:
         raise ConfigError(f"backend {name!r} is already registered")
     _BACKENDS[name] = constructor
+    _INFO[name] = info if info is not None else BackendInfo()
+
+
+def backend_info(name: str) -> BackendInfo:
+    """The registered :class:`BackendInfo` of backend ``name`` (a plugin's default when it gave none).
+
+    >>> backend_info("stepwise").protocols, backend_info("llamacpp").local
+    (('paper',), True)
+    """
+    _constructor(name)  # refuses an unknown name, loads an entry point
+    return _INFO.get(name, BackendInfo())
+
+
+def registered() -> dict[str, BackendInfo]:
+    """Every backend registered so far and its info, in the order of registration (entry points not loaded)."""
+    return {name: _INFO.get(name, BackendInfo()) for name in _BACKENDS}
 
 
 def available_backends() -> list[str]:
@@ -67,9 +130,10 @@ def _load_entry_points() -> None:
     _entry_points_loaded = True
     for point in entry_points(group=ENTRY_POINT_GROUP):
         _BACKENDS.setdefault(point.name, point.value)
+        _INFO.setdefault(point.name, BackendInfo())
 
 
-def _constructor(name: str) -> BackendConstructor:
+def _constructor(name: str) -> Callable[..., Any]:
     if name not in _BACKENDS:
         _load_entry_points()
     target = _BACKENDS.get(name)
@@ -80,6 +144,11 @@ def _constructor(name: str) -> BackendConstructor:
         target = getattr(importlib.import_module(module), attribute)
         _BACKENDS[name] = target
     return target
+
+
+def backend_target(name: str) -> Callable[..., Any]:
+    """The callable registered for backend ``name``, imported on first use: a chat constructor or a rule function."""
+    return _constructor(name)
 
 
 def make_backend(
@@ -116,7 +185,25 @@ def make_backend(
     merged = base.with_overrides(
         backend=backend, model=model, adapter=adapter, base_url=base_url, api_key_env=api_key_env, **options
     )
+    if _INFO.get(merged.backend, BackendInfo()).rule:
+        raise ConfigError(f"backend {merged.backend!r} is a rule with no language model; it makes no chat backend")
     return _constructor(merged.backend)(merged, trace)
+
+
+register_backend("llamacpp", "controlagent.llm.llamacpp:from_config",
+                 info=BackendInfo(frozenset({"model", "adapter", "n_threads"}), local=True))
+register_backend("openai", "controlagent.llm.openai_http:from_config",
+                 info=BackendInfo(frozenset({"model", "base_url", "api_key_env"}), threads=True, remote=True))
+register_backend("expert", "controlagent.agents.expert:propose",
+                 info=BackendInfo(_RULE_OPTIONS, rule=True, summary="the rule-based expert engineer through the same loop"))
+register_backend("stepwise", "controlagent.agents.rules:stepwise",
+                 info=BackendInfo(_RULE_OPTIONS, rule=True, protocols=(PAPER.name,),
+                                  summary="the paper-protocol teacher: steps a small model can compute"))
+register_backend("hand-rule", "controlagent.agents.rules:hand_rule",
+                 info=BackendInfo(_RULE_OPTIONS, rule=True, protocols=(PAPER.name,),
+                                  summary="the crude floor: 4/Ts, fixed shape, one significant digit"))
+#: The backends this package registers itself (plugins come after them).
+BUILTIN: tuple[str, ...] = tuple(_BACKENDS)
 
 
 def protocol_adapter(backend: str | None, model: str | None, adapter: str | None, protocol: str) -> str | None:
