@@ -1,4 +1,4 @@
-"""The limits on untrusted input, in one place (the README's "Limits" section lists them).
+"""The limits on untrusted input, in one place (``docs/cli.md``, "Limits, errors and exit codes", lists them).
 
 Every plant, controller, model answer, server reply and run size is checked against
 these before any work starts, so that a hostile or merely mistaken input ends in a

@@ -855,8 +855,8 @@ def test_underscored_ts_is_refused_on_the_command_line() -> None:
 
 
 def test_sigterm_ends_a_run_with_the_documented_status(tmp_path: Path) -> None:
-    readme = (ROOT / "README.md").read_text()
-    table = readme[readme.index("## Limits, errors and exit codes"):readme.index("Untrusted input is bounded")]
+    reference = (ROOT / "docs" / "cli.md").read_text()
+    table = reference[reference.index("## Limits, errors and exit codes"):reference.index("Untrusted input is bounded")]
     assert "| 143 |" in table and "SIGTERM" in table
     out = tmp_path / "run"
     process = subprocess.Popen([sys.executable, "-m", "controlagent.cli", "eval", "run", "--method", "expert",
