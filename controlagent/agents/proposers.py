@@ -120,30 +120,21 @@ class RuleProposer:
 
 @dataclass(frozen=True)
 class ProposerKind:
-    """One registered kind of proposer.
+    """One registered kind of proposer: a registered backend's :class:`~controlagent.llm.factory.BackendInfo`, built.
 
     Attributes
     ----------
     name : str
         What ``--backend`` (or ``backend=``) says.
-    options : frozenset of str
-        The options it uses, of ``model``, ``adapter``, ``base_url``, ``api_key_env``,
-        ``n_threads`` and ``perturb``; any other one given is refused.
-    local : bool
-        It loads a model into this process (progress says so; compact prompts by default).
     model : str or None
         Its fixed model id when it has one (a rule set), else None (the backend resolves it).
     build : callable
         ``build(name, seed, **options) -> proposer``.
-    protocols : tuple of str
-        The protocols it runs in (:func:`check_kind_protocol` refuses the others).
-    threads : bool
-        Parallel workers may share one process as threads (an HTTP client waits on the
-        network); otherwise each worker is a process of its own.
-    remote : bool
-        It talks to a server at ``base_url`` (checked, and stored masked, before a run).
-    rule : bool
-        It answers by rule, with no language model.
+    options, local, protocols, threads, remote, rule
+        As the backend registered them (``BackendInfo``): any option not in ``options`` is
+        refused, :func:`check_kind_protocol` refuses a protocol not in ``protocols``; a
+        ``local`` kind has progress say it loads a model and compact prompts by default; a
+        ``remote`` one has its ``base_url`` checked, and stored masked, before a run.
     """
 
     name: str
