@@ -59,6 +59,9 @@ def run_command(
     types: Optional[str] = typer.Option(None, "--types", help="Comma-separated task types (default: all present)."),
     limit: Optional[int] = typer.Option(None, "--limit", help="Only the first N tasks of each type."),
     workers: int = typer.Option(1, "--workers", help="Parallel workers (processes; threads for openai)."),
+    batch: Optional[int] = typer.Option(None, "--batch", help="Design loops run together on the embedded model, "
+                                        "their answers decoded in one batch (default 8 there with one worker; "
+                                        "1: one at a time)."),
     seed: opt.Seed = 0,
     max_iter: opt.MaxIter = None,
     temperature: opt.Temperature = None,
@@ -80,7 +83,7 @@ def run_command(
         if task_set.note:
             typer.echo(f"note: {task_set.note}", err=True)
         summary = run(task_set, config, out, trials=trials, types=_types(types), limit=limit, workers=workers,
-                      command=sys.argv, progress=None if quiet else sys.stderr)
+                      command=sys.argv, progress=None if quiet else sys.stderr, batch=batch)
     except KeyboardInterrupt:
         typer.echo(f"\ninterrupted; rerun the same command to resume {out}", err=True)
         raise typer.Exit(130) from None

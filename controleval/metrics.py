@@ -75,6 +75,7 @@ class Stats:
     tokens_per_task: float | None
     seconds_per_task: float | None
     first_design: float | None = None
+    seconds_per_iteration: float | None = None  # all rows' seconds over all their iterations
 
 
 def stats(rows: Sequence[Row], field: str = "success") -> Stats:
@@ -95,7 +96,13 @@ def stats(rows: Sequence[Row], field: str = "success") -> Stats:
     won = [r.iterations for r in rows if getattr(r, field)]
     return Stats(len(by_task), len(by_trial), len(rows), asr, agsr, statistics.fmean(won) if won else None,
                  statistics.fmean(r.tokens.get("prompt", 0) + r.tokens.get("completion", 0) for r in rows),
-                 statistics.fmean(r.seconds for r in rows), first)
+                 statistics.fmean(r.seconds for r in rows), first, seconds_per_iteration(rows))
+
+
+def seconds_per_iteration(rows: Sequence[Row]) -> float | None:
+    """Wall seconds of the rows over their design iterations (None without an iteration)."""
+    iterations = sum(r.iterations for r in rows)
+    return sum(r.seconds for r in rows) / iterations if iterations else None
 
 
 def by_type(rows: Iterable[Row], field: str = "success") -> dict[str, Stats]:

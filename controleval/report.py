@@ -112,9 +112,12 @@ def render(runs: Sequence[RunData], plots: dict[str, list[tuple[str, Path]]] | N
     parts.append("## Solved by the first design (%)\n\n" + table(ours(lambda s: s.first_design)))
     parts.append("## Mean iterations of successful runs\n\n"
                  + table(ours(lambda s: s.mean_iterations, digits=2) + paper(metrics.PAPER_ITERATIONS, digits=2)))
-    parts.append("## Cost per task\n\nTokens (prompt + completion) and wall seconds per row.\n\n"
+    parts.append("## Cost per task\n\nTokens (prompt + completion) and wall seconds per row, and wall seconds per "
+                 "design iteration. In a batched run (`--batch`) a row's seconds include the waits for the other "
+                 "loops' answers decoded beside it, so they add up to more than the run's wall time.\n\n"
                  + table([(f"{n} tokens", c) for n, c in ours(lambda s: s.tokens_per_task, digits=0)]
-                         + [(f"{n} seconds", c) for n, c in ours(lambda s: s.seconds_per_task, digits=3)]))
+                         + [(f"{n} seconds", c) for n, c in ours(lambda s: s.seconds_per_task, digits=3)]
+                         + [(f"{n} s/iteration", c) for n, c in ours(lambda s: s.seconds_per_iteration, digits=3)]))
     parts.append("## With the gain-margin requirement (ASR, %)\n\nThe final design of each row checked again with "
                  "the task's `gain_margin_min` added.\n\n"
                  + table(ours(lambda s: s.asr, field="success_gm") + paper(metrics.PAPER_ASR_GM)))

@@ -50,6 +50,7 @@ from controlagent.limits import MAX_JOBS, MAX_TRIALS, MAX_WORKERS
 from controlagent.llm.runtime import physical_cores
 from controlagent.outputs import OutputError, open_fd, prepare_dir, write_text
 from controlagent.protocols import DEFAULT
+from controleval.batched import batch_size, solve_batched
 from controleval.methods import Row, RunConfig, Solver
 from controleval.tasks import ALL_TYPES, ENGINEERING_TYPES, TASK_TYPES, Task, dumps_tasks, load_tasks
 
@@ -432,6 +433,7 @@ def run(
     workers: int = 1,
     command: Sequence[str] | None = None,
     progress: TextIO | None = sys.stderr,
+    batch: int | None = None,
 ) -> RunSummary:
     """Run ``config.method`` on every selected (type, id, trial) not yet in ``out_dir``.
 
@@ -448,6 +450,9 @@ def run(
         tasks of each type. These may change between invocations of one run.
     workers
         Parallel workers: processes (one backend each), threads for the openai backend.
+    batch
+        Design loops run together on the embedded model, their answers decoded in one
+        batch (:mod:`controleval.batched`); None: :func:`controleval.batched.batch_size`.
     command
         The command line, recorded in the manifest.
     progress
@@ -457,6 +462,10 @@ def run(
         raise RunError(f"--trials must be within [1, {MAX_TRIALS}], got {trials}")
     if not 1 <= workers <= MAX_WORKERS:
         raise RunError(f"--workers must be within [1, {MAX_WORKERS}], got {workers}")
+    try:
+        batch = batch_size(config, batch, workers)
+    except ValueError as exc:
+        raise RunError(str(exc)) from None
     task_set = tasks if isinstance(tasks, TaskSet) else TaskSet(dict(tasks), "in-memory")
     selected = select_tasks(task_set.tasks, types, limit)
     n_jobs = trials * sum(len(v) for v in selected.values())
@@ -480,7 +489,7 @@ def run(
             raise RunError(f"{run_dir} has results but no {MANIFEST}; refusing to guess what made them")
         manifest["commands"] = [*manifest.get("commands", []),
                                 {"argv": list(command) if command else None, "started": _now(), "trials": trials,
-                                 "types": list(selected), "limit": limit, "workers": workers}]
+                                 "types": list(selected), "limit": limit, "workers": workers, "batch": batch}]
         manifest = _redacted_manifest(manifest)
         _write_json(run_dir / MANIFEST, manifest)
         if (run_dir / TRACES).exists() and not (run_dir / TRACES).is_dir():
@@ -501,7 +510,10 @@ def run(
                 bar.update(row)
 
             try:
-                _execute(todo, config, run_dir, workers, backend["backend"], record)
+                if batch > 1:
+                    solve_batched(todo, config, batch, lambda t, k: trace_path(run_dir, (t.type, t.id, k)), record)
+                else:
+                    _execute(todo, config, run_dir, workers, backend["backend"], record)
             except (ControlAgentError, cf.process.BrokenProcessPool) as exc:
                 what = str(exc) if isinstance(exc, ControlAgentError) else f"a worker process died ({exc})"
                 raise RunError(f"{what}; {bar.done} of {len(jobs)} row(s) are saved in {run_dir}, "

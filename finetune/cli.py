@@ -88,6 +88,8 @@ def collect_command(
     compact: Optional[bool] = typer.Option(None, "--compact/--full", help="Prompt variant (default: compact for "
                                            "llama.cpp, full for openai)."),
     workers: int = typer.Option(1, "--workers"),
+    batch: Optional[int] = typer.Option(None, "--batch", help="Design loops run together on the embedded model "
+                                        "(default 8 there with one worker; 1: one at a time)."),
     quiet: bool = typer.Option(False, "--quiet", help="No progress bars."),
 ) -> None:
     """Run any agent (the specialist, a larger GGUF, an endpoint) on training tasks and keep its traces.
@@ -107,7 +109,7 @@ def collect_command(
                            seed=seed_list[0] if seed_list else 0)
         config.check()
         return run_agent(seed_list, out, config, types=parse_types(types), limit=limit, trials=trials,
-                         workers=workers, engineering=engineering, progress=not quiet)
+                         workers=workers, engineering=engineering, progress=not quiet, batch=batch)
 
     _print_runs(collect)
 

@@ -91,13 +91,14 @@ def check_training_seeds(seeds: Sequence[int]) -> None:
 
 def run_agent(seeds: Sequence[int], out: str | Path, config: Any, *, types: Sequence[str] | None = None,
               limit: int | None = None, trials: int = 1, workers: int = 1, engineering: int = 0,
-              progress: TextIO | None | bool = True) -> list[Path]:
+              progress: TextIO | None | bool = True, batch: int | None = None) -> list[Path]:
     """Run any agent (a :class:`controleval.methods.RunConfig`) on the training tasks of each seed.
 
     The traces of an LLM agent (the local specialist sampling at T > 0, a larger GGUF, an
     OpenAI-compatible endpoint) become training data the same way a rule teacher's do:
     ``finetune data`` keeps the trajectories Python verified. One run directory per seed,
-    ``out/seed-<seed>``, resumable like any eval run.
+    ``out/seed-<seed>``, resumable like any eval run. ``batch``: design loops decoded
+    together (:func:`controleval.batched.batch_size`).
     """
     from controleval.runner import TaskSet, run
 
@@ -109,7 +110,7 @@ def run_agent(seeds: Sequence[int], out: str | Path, config: Any, *, types: Sequ
         run_dir = Path(out) / f"seed-{seed}"
         command = ["controlagent", "finetune", "collect", "--seeds", str(seed), "--protocol", config.run_protocol]
         run(TaskSet(tasks, f"generated-seed-{seed}"), config, run_dir, types=types, limit=limit, trials=trials,
-            workers=workers, command=command, progress=stream)
+            workers=workers, command=command, progress=stream, batch=batch)
         dirs.append(run_dir)
     return dirs
 

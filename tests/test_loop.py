@@ -58,10 +58,43 @@ def test_memory_and_feedback_after_each_failure_kind():
 
 def test_budget_exhaustion_returns_best_failed_design_with_reason():
     script = Scripted([ans(0.5, 3.16), ans(1.0, 3.16), ans(0.2, 3.16)] + [ans(0.3, 3.16)] * 7)
-    result = run_design(DEMO, REQ, script)
+    result = run_design(DEMO, REQ, script, options=LoopOptions(patience=0))
     assert not result.success and result.iterations == AGENTS[1].budget == 10
     assert result.best.parameter == [1.0, 3.16]
     assert "budget of 10 iteration(s) spent" in result.reason and "longer than the allowed" in result.reason
+
+
+def test_a_loop_without_progress_stops_early_with_its_best_design():
+    script = Scripted([ans(0.5, 3.16), ans(1.0, 3.16), ans(0.2, 3.16)] + [ans(0.3, 3.16)] * 7)
+    result = run_design(DEMO, REQ, script, options=LoopOptions(patience=4))
+    assert not result.success and result.iterations == 2 + 4  # the best came at 2; four designs found nothing better
+    assert result.best.parameter == [1.0, 3.16]
+    assert result.reason.startswith("stopped early at iteration 6 of 10: no better design in the last 4 iterations;")
+    assert "best stable design" in result.reason and "longer than the allowed" in result.reason
+
+
+def test_a_loop_that_keeps_improving_keeps_its_budget():
+    steps = [0.3 + 0.08 * k for k in range(9)]  # slow designs, each settling faster than the one before
+    result = run_design(DEMO, REQ, Scripted([ans(w, 3.16) for w in steps] + [ans(3.0, 3.16)]),
+                        options=LoopOptions(patience=1))
+    assert result.success and result.iterations == 10
+
+
+class Refused(Scripted):
+    """Answers that repeat its first design: every one is asked again, to the limit."""
+
+    samples = True
+
+
+def test_a_loop_whose_answers_are_all_refused_stops_early():
+    from controlagent.agents.loop import MAX_RESAMPLES
+
+    per_iteration = 1 + MAX_RESAMPLES
+    script = Refused([ans(0.5, 3.16)] + [ans(0.5, 3.16)] * (per_iteration * 9))
+    result = run_design(DEMO, REQ, script, options=LoopOptions(patience=0, refused=3))
+    assert result.iterations == 1 + 3 and result.resamples == 3 * MAX_RESAMPLES
+    assert "every answer of the last 3 iterations was asked again to the limit" in result.reason
+    assert len(script.prompts) == 1 + 3 * per_iteration
 
 
 def test_garbage_only_is_survived():

@@ -16,7 +16,7 @@ from dataclasses import dataclass, field
 from typing import Any, Callable, Protocol, Sequence
 
 from controlagent._blas import single_thread_blas
-from controlagent.agents import templates
+from controlagent.agents import stall, templates
 from controlagent.agents.rules import STEP_CONSTANTS, STEP_WORDS
 from controlagent.agents.specs import AGENTS, AgentSpec
 from controlagent.agents.table import Candidate, design_table, render_table
@@ -48,9 +48,13 @@ class LoopOptions:
     temperature: float | None = None
     seed: int | None = None
     max_tokens: int | None = None
+    patience: int = stall.PATIENCE  # stop after this many iterations without progress (0: use the whole budget)
+    refused: int = stall.REFUSED  # ... or this many in a row resampled to the limit (0: never)
 
     def __post_init__(self) -> None:
         check_protocol(self.protocol)
+        if self.patience < 0 or self.refused < 0:
+            raise ControlAgentError(f"patience and refused must be at least 0, got {self.patience}, {self.refused}")
 
     @property
     def table(self) -> bool:
@@ -354,6 +358,8 @@ def _run_design(plant: Plant, req: Requirements, proposer: Proposer, spec: Agent
     start = time.perf_counter()
     ptok = ctok = resamples = 0
     steps = protocols.get(options.protocol).checks_steps
+    progress = stall.Stall(options.patience, options.refused)
+    stopped = None
     for k in range(1, budget + 1):
         table = current_table(spec, plant, req, memory, options)
         messages = build_messages(spec, plant, req, memory, options, table)
@@ -361,10 +367,12 @@ def _run_design(plant: Plant, req: Requirements, proposer: Proposer, spec: Agent
         answer = proposer.propose(messages, schema, context, options)
         ptok += answer.prompt_tokens
         ctok += answer.completion_tokens
+        asked = 0
         for n in range(1, MAX_RESAMPLES + 1 if getattr(proposer, "samples", False) else 1):
             why = rejection(answer.parsed, context, steps, messages[-1]["content"]) if options.python_agent else None
             if why is None:
                 break
+            asked = n
             if trace is not None:
                 trace.write("resample", task=task, iteration=k, repeats=why.get("repeats"),
                             slips=why.get("slips", []), brackets=why.get("brackets", []),
@@ -384,6 +392,10 @@ def _run_design(plant: Plant, req: Requirements, proposer: Proposer, spec: Agent
             on_iteration(k, attempt)
         if attempt.success:
             break
+        progress.add(attempt, req, asked == MAX_RESAMPLES)
+        stopped = progress.reason() if k < budget else None
+        if stopped is not None:
+            break
     best = best_attempt(memory.attempts, req)
     success = bool(best and best.success)
     if success:
@@ -393,8 +405,11 @@ def _run_design(plant: Plant, req: Requirements, proposer: Proposer, spec: Agent
         reason = (f"no stable design found in {len(memory.attempts)} iteration(s)" if measured
                   else f"no usable design in {len(memory.attempts)} iteration(s)")
     else:
-        reason = (f"budget of {budget} iteration(s) spent; best stable design: "
-                  + (best.assessment.feedback() if best.assessment else ""))
+        spent = (f"stopped early at iteration {len(memory.attempts)} of {budget}: {stopped}" if stopped
+                 else f"budget of {budget} iteration(s) spent")
+        reason = spent + "; best stable design: " + (best.assessment.feedback() if best.assessment else "")
+    if stopped and best is None:
+        reason += f"; stopped early at iteration {len(memory.attempts)} of {budget}: {stopped}"
     result = DesignResult(success, spec.number, len(memory.attempts), memory.attempts, best, reason, ptok, ctok,
                           time.perf_counter() - start, spec.knob_names, resamples)
     if trace is not None:

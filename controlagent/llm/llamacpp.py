@@ -1,9 +1,11 @@
 """In-process llama.cpp backend (llama-cpp-python), with one loaded model per process.
 
 The model stays loaded between calls (and between backends asking for the same model,
-adapter and context size), so llama.cpp keeps the KV cache of the previous prompt and
-only evaluates the tokens after the longest shared prefix: the agents' long, fixed
-system prompts are evaluated once.
+adapter and context size). Every completion is decoded by the model's batch decoder
+(:mod:`controlagent.llm.batch`): one call at a time on its solo slot, or several
+backends' calls together, each on a slot of its own (:meth:`LlamaCppBackend.use_slot`).
+Each slot keeps the KV cache of its previous prompt and only evaluates the tokens after
+the longest shared prefix: the agents' long, fixed system prompts are evaluated once.
 
 llama_cpp is imported when a backend is first made, never at ``controlagent --help``.
 """
@@ -18,6 +20,7 @@ from pathlib import Path
 from typing import Any
 
 from controlagent.llm.base import ChatBackend, ChatDefaults, ChatRequest, Completion, TraceSink
+from controlagent.llm.batch import BatchDecoder
 from controlagent.llm.errors import BackendError, SchemaError
 from controlagent.llm.grammar import schema_to_gbnf
 from controlagent.llm.runtime import free_cores, import_llama_cpp, model_loading
@@ -76,6 +79,7 @@ class _LoadedModel:
         self.template = ChatTemplate(source, bos_token=bos, eos_token=eos)
         self.stop = [s for s in dict.fromkeys((*stop, eos)) if s]
         self._grammars: dict[str, Any] = {}
+        self._decoder: BatchDecoder | None = None
 
     def _token_text(self, token: int) -> str:
         if token < 0:
@@ -88,6 +92,28 @@ class _LoadedModel:
         if len(tokens) > 1 and tokens[0] == tokens[1] == self.bos_id:
             tokens = tokens[1:]
         return tokens
+
+    def decoder(self, n_slots: int, n_ctx: int, n_threads: int) -> BatchDecoder:
+        """The batch decoder with at least ``n_slots`` slots for batched backends, plus the solo slot.
+
+        Made on first use; its last slot (:meth:`solo_slot`) is the one-call-at-a-time path.
+        """
+        if self._decoder is None or self._decoder.n_seq < n_slots + 1:
+            if self._decoder is not None:
+                self._decoder.close("the batch decoder was replaced by a larger one")
+            self._decoder = BatchDecoder(self.llama, n_slots + 1, n_ctx, n_threads, self.stop)
+        return self._decoder
+
+    def drop_decoder(self, why: str) -> None:
+        """Close the batch decoder (its callers get ``why`` as a :class:`BackendError`)."""
+        if self._decoder is not None:
+            self._decoder.close(why)
+            self._decoder = None
+
+    def grammar_text(self, schema: JsonSchema) -> str:
+        """The GBNF text of `schema`, checked by llama.cpp's parser (see :meth:`grammar`)."""
+        self.grammar(schema)
+        return schema_to_gbnf(schema)
 
     def grammar(self, schema: JsonSchema) -> Any:
         """The ``LlamaGrammar`` for `schema`, checked once by llama.cpp's own parser.
@@ -106,13 +132,8 @@ class _LoadedModel:
             self._grammars[text] = import_llama_cpp().LlamaGrammar.from_string(text, verbose=False)
         return self._grammars[text]
 
-    def cached_prefix(self, tokens: list[int]) -> int:
-        """Prompt tokens llama.cpp will take from its KV cache instead of evaluating."""
-        llama = self.llama
-        shared = llama.longest_token_prefix(llama._input_ids[: llama.n_tokens].tolist(), tokens)
-        return min(shared, len(tokens) - 1)
-
     def close(self) -> None:
+        self.drop_decoder("the model was unloaded")
         self.llama.close()
 
 
@@ -201,6 +222,9 @@ class LlamaCppBackend(ChatBackend):
             n_ctx=int(n_ctx),
             n_threads=n_threads or free_cores(),
         )
+        self._slot: int | None = None
+        self._n_seq = 1
+        self._aborted: str | None = None
         self._loaded()  # load now, so a broken file fails here and not mid-run
 
     def _adapter(self, adapter: str | Path | None, registry: Registry) -> ResolvedModel | None:
@@ -244,44 +268,61 @@ class LlamaCppBackend(ChatBackend):
         with _model_lock:
             return self._loaded().template.render(turns)
 
-    def _complete(self, request: ChatRequest) -> Completion:
-        with _model_lock:
-            return self._generate(self._loaded(), request)
+    def use_slot(self, slot: int | None, n_seq: int = 1) -> None:
+        """Decode this backend's calls on ``slot`` of the model's shared batch decoder of ``n_seq`` slots.
 
-    def _generate(self, loaded: _LoadedModel, request: ChatRequest) -> Completion:
-        """Run one completion on the loaded model (the caller holds the model lock)."""
-        tokens = loaded.tokens(loaded.template.render(request.messages))
-        room = self._key.n_ctx - len(tokens)
-        if room < 1:
-            return Completion(
-                text="",
-                finish_reason="error",
-                prompt_tokens=len(tokens),
-                completion_tokens=0,
-                model=self.model_id,
-                error=f"the prompt has {len(tokens)} tokens, more than the context of {self._key.n_ctx}",
-            )
-        grammar = loaded.grammar(request.schema) if request.schema is not None else None
-        cached = loaded.cached_prefix(tokens)
-        try:
-            output = loaded.llama.create_completion(
-                tokens,
-                max_tokens=min(request.max_tokens, room),
-                temperature=request.temperature,
-                seed=request.seed,
-                grammar=grammar,
-                stop=loaded.stop,
-            )
-        except (RuntimeError, ValueError) as exc:
-            raise BackendError(f"llama.cpp failed while generating: {exc}") from None
-        choice, usage = output["choices"][0], output["usage"]
+        Backends on different slots answer concurrently (each from its own thread), decoded
+        together (:mod:`controlagent.llm.batch`); None goes back to one call at a time.
+        """
+        if slot is not None and not 0 <= slot < n_seq:
+            raise ValueError(f"slot must be within [0, {n_seq}), got {slot}")
+        self._slot, self._n_seq, self._aborted = slot, n_seq, None
+
+    def _complete(self, request: ChatRequest) -> Completion:
+        if self._slot is not None:
+            return self._decode(request, self._slot)
+        with _model_lock:  # one solo call at a time, on the decoder's solo slot
+            return self._decode(request, None)
+
+    def abort(self, why: str) -> None:
+        """Fail the batch decoder's calls in flight, and this backend's batched calls to come, with ``why``.
+
+        For a stopped run; :meth:`use_slot` makes the backend usable again.
+        """
+        with _model_lock:
+            self._aborted = why
+            if _cached is not None and _cached[0] == self._key:
+                _cached[1].drop_decoder(why)
+
+    def _decode(self, request: ChatRequest, slot: int | None) -> Completion:
+        """Run one completion on ``slot`` of the model's batch decoder (None: its solo slot).
+
+        Every call goes through the decoder, alone or beside other slots' calls, so an
+        answer does not depend on how many were decoded with it (:mod:`controlagent.llm.batch`).
+        """
+        with _model_lock:
+            if slot is not None and self._aborted is not None:
+                raise BackendError(self._aborted)
+            loaded = self._loaded()
+            tokens = loaded.tokens(loaded.template.render(request.messages))
+            if self._key.n_ctx - len(tokens) < 1:
+                return self._too_long(len(tokens))
+            grammar = loaded.grammar_text(request.schema) if request.schema is not None else None
+            decoder = loaded.decoder(self._n_seq if slot is not None else 0, self._key.n_ctx, self._key.n_threads)
+        out = decoder.complete(decoder.n_seq - 1 if slot is None else slot, tokens, grammar=grammar,
+                               temperature=request.temperature, seed=request.seed, max_tokens=request.max_tokens)
+        return Completion(text=out.text, finish_reason=out.finish_reason, prompt_tokens=out.prompt_tokens,
+                          completion_tokens=out.completion_tokens, model=self.model_id,
+                          cached_tokens=out.cached_tokens)
+
+    def _too_long(self, n_tokens: int) -> Completion:
         return Completion(
-            text=choice["text"],
-            finish_reason=choice["finish_reason"] or "stop",
-            prompt_tokens=usage["prompt_tokens"],
-            completion_tokens=usage["completion_tokens"],
+            text="",
+            finish_reason="error",
+            prompt_tokens=n_tokens,
+            completion_tokens=0,
             model=self.model_id,
-            cached_tokens=cached,
+            error=f"the prompt has {n_tokens} tokens, more than the context of {self._key.n_ctx}",
         )
 
     def close(self) -> None:

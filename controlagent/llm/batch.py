@@ -1,0 +1,315 @@
+"""Several chat completions decoded together: one llama.cpp context, one sequence per slot.
+
+The design loop asks one question at a time, and a 135M-parameter model on two cores
+spends most of each answer waiting on one-token decodes that leave the matrix kernels
+idle. :class:`BatchDecoder` lets several design loops (threads, one per slot) share a
+context with ``n_seq_max`` sequences: every step decodes the next token of every
+answer in flight, and the prompt of a newly arrived request, in one ``llama_decode``.
+
+What each answer depends on is kept to its own request: every slot is a sequence of
+its own in a non-unified KV cache (attention sees only that sequence), every request
+has its own sampler chain seeded by its own seed, built exactly as llama-cpp-python's
+``create_completion`` builds its chain (penalties, grammar, top-k 40, typical 1, top-p
+0.95, min-p 0.05, temperature, a seeded draw).
+
+The matrix kernels of llama.cpp's CPU backend compute a one-token decode another way
+than a decode of two or more tokens (we measured logits up to 0.6 apart, 3 at the
+sampling temperature 0.2), while with two or more tokens each token's logits do not
+depend on the other tokens of the batch, nor on the thread count. So a step that
+would decode a single token decodes a pad token beside it, in a sequence of its own
+that is cleared after each step: every answer is then decoded with the same numbers
+whether it ran alone or beside others (``docs/controleval.md``).
+
+Each slot keeps the tokens already in its KV cache, so a request that starts like the
+slot's previous one (the same system prompt, the same task's growing memory) decodes
+only what is new, as the one-at-a-time backend does.
+"""
+
+from __future__ import annotations
+
+import ctypes
+import threading
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from typing import Any
+
+from controlagent.llm.errors import BackendError
+from controlagent.llm.runtime import import_llama_cpp
+
+#: Sampling settings of llama-cpp-python's ``create_completion`` defaults, which the one-at-a-time backend uses.
+TOP_K, TYPICAL_P, TOP_P, MIN_P, PENALTY_LAST_N = 40, 1.0, 0.95, 0.05, 64
+#: Most tokens one ``llama_decode`` takes (prompts longer than this are fed in pieces).
+N_BATCH = 2048
+
+
+@dataclass
+class Decoded:
+    """What one request produced: the answer's tokens and text, and why it stopped."""
+
+    text: str
+    finish_reason: str
+    prompt_tokens: int
+    completion_tokens: int
+    cached_tokens: int
+
+
+@dataclass
+class _Job:
+    """One request in flight on one slot."""
+
+    slot: int
+    prompt: list[int]
+    max_tokens: int
+    sampler: Any
+    feed: list[int] = field(default_factory=list)
+    out: list[int] = field(default_factory=list)
+    text: bytes = b""
+    cached: int = 0
+    finish: str | None = None
+    error: str | None = None
+    done: threading.Event = field(default_factory=threading.Event)
+
+
+def common_prefix(a: Sequence[int], b: Sequence[int]) -> int:
+    """Length of the longest common prefix of two token lists.
+
+    >>> common_prefix([1, 2, 3], [1, 2, 4, 5]), common_prefix([], [1])
+    (2, 0)
+    """
+    n = 0
+    for x, y in zip(a, b):
+        if x != y:
+            break
+        n += 1
+    return n
+
+
+class BatchDecoder:
+    """Decode the requests of ``n_seq`` slots together on one context of a loaded ``Llama``.
+
+    Parameters
+    ----------
+    llama
+        The loaded ``llama_cpp.Llama`` (its model weights and LoRA adapter are shared).
+    n_seq
+        Slots (sequences); slot ``i`` is used by one caller at a time.
+    n_ctx_seq
+        Context of each slot in tokens (the one-at-a-time backend's context).
+    n_threads
+        CPU threads of the decodes.
+    stop
+        Stop strings besides the model's end-of-generation tokens.
+    """
+
+    def __init__(self, llama: Any, n_seq: int, n_ctx_seq: int, n_threads: int, stop: Sequence[str]) -> None:
+        if n_seq < 1:
+            raise ValueError(f"n_seq must be at least 1, got {n_seq}")
+        self.lib = import_llama_cpp().llama_cpp
+        self.llama, self.n_seq, self.n_ctx_seq = llama, n_seq, n_ctx_seq
+        self.stop = [s.encode("utf-8") for s in stop if s]
+        params = type(llama.context_params).from_buffer_copy(llama.context_params)
+        self.pad_seq = n_seq  # the sequence of the pad token (see the module docstring)
+        params.n_ctx = n_ctx_seq * (n_seq + 1)
+        params.n_seq_max = n_seq + 1
+        params.kv_unified = False  # every sequence attends only to its own cells
+        params.n_batch = N_BATCH
+        params.n_threads = params.n_threads_batch = n_threads
+        self.ctx = self.lib.llama_init_from_model(llama._model.model, params)
+        if not self.ctx:
+            raise BackendError(f"llama.cpp could not make a context of {n_seq} sequences x {n_ctx_seq} tokens")
+        adapter = getattr(llama, "_lora_adapter", None)
+        if adapter is not None:
+            adapters = (self.lib.llama_adapter_lora_p_ctypes * 1)(adapter)
+            scales = (ctypes.c_float * 1)(llama.lora_scale)
+            if self.lib.llama_set_adapters_lora(self.ctx, adapters, 1, scales):
+                self.lib.llama_free(self.ctx)
+                raise BackendError("llama.cpp could not apply the LoRA adapter to the batch context")
+        self.memory = self.lib.llama_get_memory(self.ctx)
+        self.vocab = self.lib.llama_model_get_vocab(llama._model.model)
+        self.n_vocab = llama.n_vocab()
+        self.pad_token = max(0, llama.token_bos())
+        self.batch = self.lib.llama_batch_init(N_BATCH, 0, 1)
+        self.cache: list[list[int]] = [[] for _ in range(n_seq)]  # tokens in each slot's KV cells
+        self.busy: set[int] = set()
+        self.pending: list[_Job] = []
+        self.active: list[_Job] = []
+        self.closed: str | None = None
+        self.cond = threading.Condition()
+        self.steps = 0
+        self.decoded_tokens = 0
+        self.thread = threading.Thread(target=self._loop, daemon=True, name="llama-batch")
+        self.thread.start()
+
+    # ------------------------------------------------------------------ callers
+
+    def sampler(self, grammar: str | None, temperature: float, seed: int) -> Any:
+        """A sampler chain built as ``create_completion`` builds it (the caller owns it until submitted)."""
+        lib = self.lib
+        chain = lib.llama_sampler_chain_init(lib.llama_sampler_chain_default_params())
+        parts = [lib.llama_sampler_init_penalties(self.n_vocab, PENALTY_LAST_N, 1.0, 0.0, 0.0)]
+        if grammar is not None:
+            g = lib.llama_sampler_init_grammar(self.vocab, grammar.encode("utf-8"), b"root")
+            if not g:
+                lib.llama_sampler_free(chain)
+                lib.llama_sampler_free(parts[0])
+                raise BackendError("llama.cpp rejected the answer's grammar")
+            parts.append(g)
+        if temperature == 0.0:
+            parts.append(lib.llama_sampler_init_greedy())
+        else:
+            parts += [lib.llama_sampler_init_top_k(TOP_K), lib.llama_sampler_init_typical(TYPICAL_P, 1),
+                      lib.llama_sampler_init_top_p(TOP_P, 1), lib.llama_sampler_init_min_p(MIN_P, 1),
+                      lib.llama_sampler_init_temp(temperature), lib.llama_sampler_init_dist(seed)]
+        for part in parts:
+            lib.llama_sampler_chain_add(chain, part)
+        return chain
+
+    def complete(self, slot: int, prompt: Sequence[int], *, grammar: str | None, temperature: float, seed: int,
+                 max_tokens: int) -> Decoded:
+        """Decode one answer to ``prompt`` on ``slot`` (blocks until it is done, beside the other slots')."""
+        if not 0 <= slot < self.n_seq:
+            raise ValueError(f"slot must be within [0, {self.n_seq}), got {slot}")
+        if not prompt or len(prompt) >= self.n_ctx_seq:
+            raise BackendError(f"a prompt of {len(prompt)} tokens does not fit a slot of {self.n_ctx_seq}")
+        job = _Job(slot, list(prompt), max(1, min(max_tokens, self.n_ctx_seq - len(prompt))),
+                   self.sampler(grammar, temperature, seed))
+        with self.cond:
+            if self.closed is not None:
+                self.lib.llama_sampler_free(job.sampler)
+                raise BackendError(self.closed)
+            if slot in self.busy:
+                self.lib.llama_sampler_free(job.sampler)
+                raise BackendError(f"slot {slot} already has a request in flight")
+            self.busy.add(slot)
+            self.pending.append(job)
+            self.cond.notify_all()
+        job.done.wait()
+        if job.error is not None:
+            raise BackendError(job.error)
+        return Decoded(job.text.decode("utf-8", errors="ignore"), job.finish or "stop", len(job.prompt),
+                       len(job.out), job.cached)
+
+    def close(self, why: str = "the model was unloaded") -> None:
+        """Fail every request in flight or to come with ``why``, stop the decode thread, free the context."""
+        with self.cond:
+            if self.closed is None:
+                self.closed = why
+            self.cond.notify_all()
+        if self.thread is not threading.current_thread():
+            self.thread.join()
+        with self.cond:
+            if self.ctx is not None:
+                self.lib.llama_batch_free(self.batch)
+                self.lib.llama_free(self.ctx)
+                self.ctx = None
+
+    # ------------------------------------------------------------------ the decode thread
+
+    def _loop(self) -> None:
+        while True:
+            with self.cond:
+                while self.closed is None and not self.pending and not self.active:
+                    self.cond.wait()
+                if self.closed is not None:
+                    for job in self.pending + self.active:
+                        self._finish(job, error=self.closed)
+                    self.pending, self.active = [], []
+                    return
+                for job in self.pending:
+                    self._admit(job)
+                self.active += self.pending
+                self.pending = []
+                jobs = list(self.active)
+            try:
+                self._step(jobs)
+            except Exception as exc:  # noqa: BLE001 - a failed decode fails its requests, never the thread
+                for job in jobs:
+                    self._finish(job, error=f"llama.cpp failed while decoding: {exc}")
+            with self.cond:
+                self.active = [j for j in self.active if not j.done.is_set()]
+
+    def _admit(self, job: _Job) -> None:
+        """Reuse the slot's cached prefix; what is left of the prompt is fed next."""
+        cache = self.cache[job.slot]
+        keep = min(common_prefix(cache, job.prompt), len(job.prompt) - 1)  # the last prompt token gives the logits
+        self.lib.llama_memory_seq_rm(self.memory, job.slot, keep, -1)
+        del cache[keep:]
+        job.cached = keep
+        job.feed = job.prompt[keep:]
+
+    def _step(self, jobs: list[_Job]) -> None:
+        """One ``llama_decode`` of every job's next tokens, then one sampled token for each job that needs one."""
+        b, room, fed, logits = self.batch, N_BATCH, [], {}
+        for job in jobs:
+            take = job.feed[:max(1, room)] if room > 0 else []
+            if not take:
+                continue
+            pos = len(self.cache[job.slot])
+            last = len(take) == len(job.feed)
+            for i, token in enumerate(take):
+                n = b.n_tokens
+                b.token[n], b.pos[n], b.n_seq_id[n] = token, pos + i, 1
+                b.seq_id[n][0] = job.slot
+                b.logits[n] = last and i == len(take) - 1
+                b.n_tokens += 1
+            if last:
+                logits[id(job)] = b.n_tokens - 1
+            fed.append((job, take))
+            room -= len(take)
+        if not fed:
+            return
+        padded = b.n_tokens == 1
+        if padded:
+            b.token[1], b.pos[1], b.n_seq_id[1], b.logits[1] = self.pad_token, 0, 1, False
+            b.seq_id[1][0] = self.pad_seq
+            b.n_tokens = 2
+        rc = self.lib.llama_decode(self.ctx, b)
+        b.n_tokens = 0
+        if padded:
+            self.lib.llama_memory_seq_rm(self.memory, self.pad_seq, -1, -1)
+        if rc != 0:
+            for job, _ in fed:
+                self._finish(job, error=f"llama.cpp could not decode the batch (code {rc})")
+            return
+        self.steps += 1
+        self.decoded_tokens += sum(len(t) for _, t in fed)
+        for job, take in fed:
+            self.cache[job.slot] += take
+            job.feed = job.feed[len(take):]
+            if id(job) in logits:
+                self._sampled(job, self.lib.llama_sampler_sample(job.sampler, self.ctx, logits[id(job)]))
+
+    def _sampled(self, job: _Job, token: int) -> None:
+        """Take one sampled token: stop at an end-of-generation token, a stop string or the token limit."""
+        if self.lib.llama_vocab_is_eog(self.vocab, token):
+            self._finish(job, finish="stop")
+            return
+        job.out.append(token)
+        job.text += self._piece(token)
+        for s in self.stop:
+            at = job.text.find(s)
+            if at >= 0:
+                job.text = job.text[:at]
+                self._finish(job, finish="stop")
+                return
+        if len(job.out) >= job.max_tokens:
+            self._finish(job, finish="length")
+            return
+        job.feed = [token]
+
+    def _piece(self, token: int) -> bytes:
+        buf = ctypes.create_string_buffer(64)
+        n = self.lib.llama_token_to_piece(self.vocab, token, buf, len(buf), 0, False)
+        if n < 0:
+            buf = ctypes.create_string_buffer(-n)
+            n = self.lib.llama_token_to_piece(self.vocab, token, buf, len(buf), 0, False)
+        return buf.raw[:n]
+
+    def _finish(self, job: _Job, *, finish: str | None = None, error: str | None = None) -> None:
+        if job.done.is_set():
+            return
+        job.finish, job.error = finish, error
+        self.lib.llama_sampler_free(job.sampler)
+        with self.cond:
+            self.busy.discard(job.slot)
+        job.done.set()
