@@ -3,8 +3,8 @@
 Runs ``controlagent eval run --method controlagent --protocol paper --limit 5`` (the
 builtin set's first five tasks of each type, the shipped paper adapter, one trial) twice
 through :func:`controleval.runner.run`, each into a temporary run directory: first with
-``batch=1`` (one design loop at a time), then with ``batch=N`` (N loops decoded
-together). It prints each pass's wall time, successes, design iterations, generated
+``batch=N`` (N loops decoded together), then with ``batch=1`` (one design loop at a
+time). It prints each pass's wall time, successes, design iterations, generated
 tokens per second and the load average around it, the ratio of the wall times, and
 whether the rows agree (success, iterations, controller) task by task.
 
@@ -44,6 +44,11 @@ def _pass(config: RunConfig, out: Path, batch: int, args: argparse.Namespace) ->
             "load": f"{before} -> {_load()}"}
 
 
+def _show(label: str, p: dict) -> None:
+    print(f"{label:15s} {p['wall']:8.1f} s  ok {p['ok']}/{len(p['rows'])}  iterations {p['iterations']}  "
+          f"{p['generated'] / p['wall']:6.1f} generated tokens/s  load {p['load']}", flush=True)
+
+
 def _same(a, b) -> bool:
     return (a.success, a.iterations, a.controller) == (b.success, b.iterations, b.controller)
 
@@ -58,13 +63,12 @@ def main(argv: list[str] | None = None) -> None:
     args = ap.parse_args(argv)
     config = RunConfig("controlagent", protocol="paper", compact=True, max_iter=args.max_iter,
                        n_threads=args.threads)
-    with tempfile.TemporaryDirectory() as tmp:
-        one = _pass(config, Path(tmp) / "one", 1, args)
+    with tempfile.TemporaryDirectory() as tmp:  # batched first: on a busy machine its figure comes out first
         many = _pass(config, Path(tmp) / "batched", args.batch, args)
+        _show(f"batched x{args.batch}", many)
+        one = _pass(config, Path(tmp) / "one", 1, args)
+        _show("one at a time", one)
     n = len(one["rows"])
-    for label, p in (("one at a time", one), (f"batched x{args.batch}", many)):
-        print(f"{label:15s} {p['wall']:8.1f} s  ok {p['ok']}/{len(p['rows'])}  iterations {p['iterations']}  "
-              f"{p['generated'] / p['wall']:6.1f} generated tokens/s  load {p['load']}")
     print(f"ratio (one at a time / batched): wall {one['wall'] / many['wall']:.2f}x, "
           f"tokens/s {(many['generated'] / many['wall']) / (one['generated'] / one['wall']):.2f}x")
     differ = sorted(k for k in one["rows"] if k not in many["rows"] or not _same(one["rows"][k], many["rows"][k]))

@@ -87,3 +87,6 @@ def test_eval_run_on_the_suite_reports_per_family(tmp_path: Path) -> None:
     text = (out / "report.md").read_text()
     assert "| double int |" in text.replace(" | ", " |\n| ") and "RHP zero" in text
     assert "paper: ControlAgent" not in text and "engineering suite" in text
+    per_iteration = next(line for line in text.splitlines() if " s/iteration |" in line)
+    seconds = sum(r["seconds"] for r in rows) / sum(r["iterations"] for r in rows)
+    assert per_iteration.rstrip(" |").endswith(f"{seconds:.3f}")  # the overall column

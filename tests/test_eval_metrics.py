@@ -29,6 +29,8 @@ def test_asr_agsr_iterations_and_costs():
     overall = table[metrics.OVERALL]
     assert overall.asr == pytest.approx(50.0) and overall.agsr == pytest.approx(200 / 3)
     assert overall.seconds_per_task == pytest.approx(10 / 6)
+    assert a.seconds_per_iteration == pytest.approx(4 / 16) and table[B].seconds_per_iteration == pytest.approx(6 / 40)
+    assert overall.seconds_per_iteration == pytest.approx(10 / 56)
     assert metrics.by_type(ROWS, "success_gm")[A].asr == pytest.approx(50.0)
 
 

@@ -4,7 +4,7 @@ The design loop asks one question at a time, and a 135M-parameter model on two c
 spends most of each answer waiting on one-token decodes that leave the matrix kernels
 idle. :class:`BatchDecoder` lets several design loops (threads, one per slot) share a
 context with ``n_seq_max`` sequences: every step decodes the next token of every
-answer in flight, and the prompt of a newly arrived request, in one ``llama_decode``.
+answer in flight in one ``llama_decode`` (a newly arrived prompt gets steps of its own).
 
 What each answer depends on is kept to its own request: every slot is a sequence of
 its own in a non-unified KV cache (attention sees only that sequence), every request
@@ -38,8 +38,6 @@ from controlagent.llm.runtime import import_llama_cpp
 
 #: Sampling settings of llama-cpp-python's ``create_completion`` defaults, which the one-at-a-time backend uses.
 TOP_K, TYPICAL_P, TOP_P, MIN_P, PENALTY_LAST_N = 40, 1.0, 0.95, 0.05, 64
-#: Most tokens one ``llama_decode`` takes (prompts longer than this are fed in pieces).
-N_BATCH = 2048
 
 
 @dataclass
@@ -112,7 +110,8 @@ class BatchDecoder:
         params.n_ctx = n_ctx_seq * (n_seq + 1)
         params.n_seq_max = n_seq + 1
         params.kv_unified = False  # every sequence attends only to its own cells
-        params.n_batch = N_BATCH
+        params.n_batch = max(params.n_ubatch, n_seq + 1)
+        self.n_ubatch = params.n_ubatch
         params.n_threads = params.n_threads_batch = n_threads
         self.ctx = self.lib.llama_init_from_model(llama._model.model, params)
         if not self.ctx:
@@ -128,7 +127,7 @@ class BatchDecoder:
         self.vocab = self.lib.llama_model_get_vocab(llama._model.model)
         self.n_vocab = llama.n_vocab()
         self.pad_token = max(0, llama.token_bos())
-        self.batch = self.lib.llama_batch_init(N_BATCH, 0, 1)
+        self.batch = self.lib.llama_batch_init(params.n_batch, 0, 1)
         self.cache: list[list[int]] = [[] for _ in range(n_seq)]  # tokens in each slot's KV cells
         self.busy: set[int] = set()
         self.pending: list[_Job] = []
@@ -238,31 +237,36 @@ class BatchDecoder:
         job.feed = job.prompt[keep:]
 
     def _step(self, jobs: list[_Job]) -> None:
-        """One ``llama_decode`` of every job's next tokens, then one sampled token for each job that needs one."""
-        b, room, fed, logits = self.batch, N_BATCH, [], {}
-        for job in jobs:
-            take = job.feed[:max(1, room)] if room > 0 else []
-            if not take:
-                continue
+        """One ``llama_decode``, then one sampled token for each job whose prompt is all in.
+
+        A step is either a piece of one job's prompt (at least two tokens, at most one
+        micro-batch) or the single next token of every job that has one, with the pad
+        token beside a lone one: llama.cpp then never splits a step into a one-token
+        micro-batch, the other way of computing (see the module docstring).
+        """
+        prefill = next((j for j in jobs if len(j.feed) >= 2), None)
+        if prefill is not None:
+            left = len(prefill.feed)
+            take = min(left, self.n_ubatch)
+            if left - take == 1:  # never leave a single token for a piece of its own
+                take -= 1
+            fed = [(prefill, prefill.feed[:take])]
+        else:
+            fed = [(j, j.feed) for j in jobs if j.feed]
+        if not fed:
+            return
+        b, logits = self.batch, {}
+        b.n_tokens = 0
+        for job, take in fed:
             pos = len(self.cache[job.slot])
             last = len(take) == len(job.feed)
             for i, token in enumerate(take):
-                n = b.n_tokens
-                b.token[n], b.pos[n], b.n_seq_id[n] = token, pos + i, 1
-                b.seq_id[n][0] = job.slot
-                b.logits[n] = last and i == len(take) - 1
-                b.n_tokens += 1
+                self._add(token, pos + i, job.slot, last and i == len(take) - 1)
             if last:
                 logits[id(job)] = b.n_tokens - 1
-            fed.append((job, take))
-            room -= len(take)
-        if not fed:
-            return
         padded = b.n_tokens == 1
         if padded:
-            b.token[1], b.pos[1], b.n_seq_id[1], b.logits[1] = self.pad_token, 0, 1, False
-            b.seq_id[1][0] = self.pad_seq
-            b.n_tokens = 2
+            self._add(self.pad_token, 0, self.pad_seq, False)
         rc = self.lib.llama_decode(self.ctx, b)
         b.n_tokens = 0
         if padded:
@@ -278,6 +282,13 @@ class BatchDecoder:
             job.feed = job.feed[len(take):]
             if id(job) in logits:
                 self._sampled(job, self.lib.llama_sampler_sample(job.sampler, self.ctx, logits[id(job)]))
+
+    def _add(self, token: int, pos: int, seq: int, logits: bool) -> None:
+        b = self.batch
+        n = b.n_tokens
+        b.token[n], b.pos[n], b.n_seq_id[n], b.logits[n] = token, pos, 1, logits
+        b.seq_id[n][0] = seq
+        b.n_tokens = n + 1
 
     def _sampled(self, job: _Job, token: int) -> None:
         """Take one sampled token: stop at an end-of-generation token, a stop string or the token limit."""
