@@ -176,3 +176,18 @@ def test_a_failing_loop_stops_the_others_and_closes_every_solver(monkeypatch: py
     assert all(s.proposer.chat_backend.aborted == ["the run was stopped"] for s in solvers)
     assert sorted(s.proposer.chat_backend.slots[0] for s in solvers) == [0, 1, 2]
     assert all(s.proposer.chat_backend.slots[-1] is None for s in solvers)
+
+
+@pytest.mark.llm
+def test_finetune_collect_batches_on_the_embedded_model(llm_dirs: Path, tmp_path: Path) -> None:
+    needs_llama_cpp()
+    from typer.testing import CliRunner
+
+    from controlagent.cli import app
+
+    res = CliRunner().invoke(app, ["finetune", "collect", "--seeds", "1240", "--out", str(tmp_path), "--protocol",
+                                   "paper", "--types", "first_order_stable_fast", "--limit", "2", "--batch", "2",
+                                   "--quiet"])
+    assert res.exit_code == 0, res.output
+    run_dir = tmp_path / "seed-1240"
+    assert read_manifest(run_dir)["commands"][-1]["batch"] == 2 and len(read_results(run_dir)) == 2

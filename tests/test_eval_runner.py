@@ -231,5 +231,5 @@ def test_a_backend_failure_stops_the_run_keeping_finished_rows(task_dir, tmp_pat
     tasks = load_task_set(str(task_dir)).tasks["first_order_stable_fast"][:3]
     tasks.append(dataclasses.replace(tasks[0], id=99))
     with pytest.raises(RunError, match=r"the server went away; 3 of 4 row\(s\) are saved"):
-        run({"first_order_stable_fast": tasks}, RunConfig("controlagent"), tmp_path / "run", progress=None)
+        run({"first_order_stable_fast": tasks}, RunConfig("controlagent"), tmp_path / "run", progress=None, batch=1)
     assert len(read_results(tmp_path / "run")) == 3
