@@ -12,6 +12,7 @@ file, resume and trace handling are unchanged.
 
 from __future__ import annotations
 
+import dataclasses
 import queue
 import threading
 from collections.abc import Callable, Sequence
@@ -19,6 +20,7 @@ from pathlib import Path
 from typing import Any
 
 from controlagent.agents.proposers import proposer_kind
+from controlagent.llm.runtime import free_cores
 from controleval.methods import Row, RunConfig, Solver, get_method
 from controleval.tasks import Task
 
@@ -72,6 +74,8 @@ def solve_batched(todo: Sequence[tuple[Task, int]], config: RunConfig, n: int,
         jobs.put(job)
     done: queue.SimpleQueue[tuple[Row | None, BaseException | None]] = queue.SimpleQueue()
     stop = threading.Event()
+    # One thread count for all: backends that differed in it would be different loads of the model.
+    config = dataclasses.replace(config, n_threads=config.n_threads or free_cores())
     solvers = [Solver(config) for _ in range(n)]
     backends = [_slot_backend(s) for s in solvers]
     for slot, backend in enumerate(backends):
