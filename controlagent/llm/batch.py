@@ -14,11 +14,11 @@ has its own sampler chain seeded by its own seed, built exactly as llama-cpp-pyt
 
 The matrix kernels of llama.cpp's CPU backend compute a one-token decode another way
 than a decode of two or more tokens (we measured logits up to 0.6 apart, 3 at the
-sampling temperature 0.2), while with two or more tokens each token's logits do not
-depend on the other tokens of the batch, nor on the thread count. So a step that
-would decode a single token decodes a pad token beside it, in a sequence of its own
-that is cleared after each step: every answer is then decoded with the same numbers
-whether it ran alone or beside others (``docs/controleval.md``).
+sampling temperature 0.2), while with two or more tokens a token's logits did not
+depend on the thread count, nor (but for rare last bits, ``docs/controleval.md``) on
+the other tokens of the batch. So a step that would decode a single token decodes a
+pad token beside it, in a sequence of its own that is cleared after each step, and an
+answer is decoded the same way whether it ran alone or beside others.
 
 Each slot keeps the tokens already in its KV cache, so a request that starts like the
 slot's previous one (the same system prompt, the same task's growing memory) decodes
