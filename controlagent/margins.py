@@ -127,12 +127,13 @@ def _freq_scale(loop: Loop, extra: list[float]) -> tuple[float, float, float]:
     crossover lies outside it.
     """
     roots = np.concatenate([_roots(loop.num), _roots(loop.den)])
-    mags = [float(m) for m in np.abs(roots) if m > 0] + _asymptote_crossings(loop) + [w for w in extra if w > 0]
+    mags = [float(m) for m in np.abs(roots) if m > 0] + [w for w in extra if w > 0]
     if loop.delay:
         mags.append(1.0 / loop.delay)
     mags = [m for m in mags if math.isfinite(m) and m > 0] or [1.0]
-    w0 = math.exp(sum(math.log(m) for m in mags) / len(mags))
-    return w0, min(mags) / 1e3, max(mags) * 1e3
+    w0 = math.exp(sum(math.log(m) for m in mags) / len(mags))  # scales the polynomial candidates
+    ends = mags + [m for m in _asymptote_crossings(loop) if math.isfinite(m) and m > 0]
+    return w0, max(min(ends) / 1e3, 1e-150), min(max(ends) * 1e3, 1e150)
 
 
 def frequency_grid(loop: Loop, lo: float, hi: float) -> np.ndarray:

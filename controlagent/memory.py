@@ -83,6 +83,8 @@ def paper_attempt(i: int, a: Attempt, req: Requirements, stable_plant: bool) -> 
     p = a.performance
     pm = "inf" if math.isinf(p.phase_margin) else _two(p.phase_margin)
     short = " short" if p.phase_margin < req.phase_margin_min else ""
+    if side == "unmeasured":
+        return f"#{i} {knobs} PM {pm} deg{short}, Ts unknown"
     return f"#{i} {knobs} PM {pm} deg{short}, Ts {_two(p.settling_time)} s {side}"
 
 

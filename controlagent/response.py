@@ -33,7 +33,7 @@ from controlagent.statespace import FeedbackLoop, ModeScales, StateSpace, StepRe
 #: The settling band, a fraction of the final value.
 SETTLING_BAND = 0.02
 #: Samples per block of a delay-free run (one matrix product yields them all).
-_CHUNK = 64
+_CHUNK = 256
 
 
 @dataclass(frozen=True)
@@ -183,7 +183,7 @@ def step_response(plant_num: Sequence[float], plant_den: Sequence[float], ctrl_n
 
     >>> f = figures(step_response([1], [1, 3, 3, 0], [1], [1]))
     >>> round(f.settling_time, 4), round(f.overshoot, 6)
-    (7.5167, 0.0)
+    (7.5166, 0.0)
     """
     from controlagent.rational import pade
 

@@ -21,7 +21,7 @@ from controlagent.rational import trim
 #: Largest ``h |p|`` for a closed-loop mode ``p`` still alive.
 STEP_RADIANS = 0.05
 #: Most integration steps (and samples) one response may take: bounds time and memory.
-MAX_STEPS = 200_000
+MAX_STEPS = 2_000_000
 
 
 @dataclass(frozen=True)
