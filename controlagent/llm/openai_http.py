@@ -217,7 +217,7 @@ class OpenAIHttpBackend(ChatBackend):
                     return _HttpFailure(status, "a redirect, not followed: the API key is sent to the configured "
                                                 "base URL only")
                 if status >= 400 or status < 200:
-                    failure = _HttpFailure(status, self._redact(_error_text(raw)))
+                    failure = _HttpFailure(status, _error_text(raw, self._redact_tree))
                     if status not in RETRY_STATUSES or failure.refused_format:
                         return failure
                     reason = f"HTTP {status}: {failure.message}"
@@ -270,7 +270,7 @@ class OpenAIHttpBackend(ChatBackend):
         try:
             reply = json.loads(raw)
         except (ValueError, RecursionError):
-            return {"_invalid_body": self._redact(raw.decode("utf-8", "replace"))[:200]}
+            return {"_invalid_body": shorten(self._redact(raw.decode("utf-8", "replace")), 200)}
         if not isinstance(reply, dict):
             return {"_invalid_body": "not a JSON object"}
         return self._redact_tree(reply)
@@ -411,18 +411,31 @@ def _count(obj: dict[str, Any], key: str) -> int:
     return int(value)
 
 
-def _error_text(body: bytes) -> str:
-    """The server's error message from an HTTP error reply, shortened."""
-    raw = body[:2000].decode("utf-8", "replace")
+def _error_text(body: bytes, redact: Callable[[Any], Any]) -> str:
+    """The server's error message from an HTTP error reply, secrets masked, then shortened.
+
+    The whole body is read and masked before anything is cut: a key that straddled the
+    cut would otherwise leave its first part in the message.
+    """
+    text = redact(body.decode("utf-8", "replace"))
     try:
-        data = json.loads(raw)
+        data = redact(json.loads(body))  # masked again once parsed: JSON may escape a key's characters
         message = data.get("error", data) if isinstance(data, dict) else data
         if isinstance(message, dict):
             message = message.get("message", message)
-        raw = message if isinstance(message, str) else json.dumps(message)
+        text = message if isinstance(message, str) else json.dumps(message)
     except (ValueError, RecursionError):
         pass
-    return (str(raw).strip() or "no message")[:300]
+    return shorten(str(text).strip() or "no message", 300)
+
+
+def shorten(text: str, limit: int) -> str:
+    """`text` cut to `limit` characters (give it masked text: cutting comes last).
+
+    >>> shorten("abcdef", 4), shorten("abc", 4)
+    ('abc…', 'abc')
+    """
+    return text if len(text) <= limit else text[: limit - 1] + "…"
 
 
 def api_key(variable: str) -> str:
