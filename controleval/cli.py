@@ -97,7 +97,7 @@ def report_command(
     """Write a markdown report (paper-style tables, plots beside it) for one or more runs."""
     from controleval.report import write_report
 
-    path = write_report(runs, out)
+    path = write_report(runs, out, warn=lambda line: typer.echo(f"warning: {line}", err=True))
     typer.echo(f"report: {path}")
 
 

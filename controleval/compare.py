@@ -17,7 +17,7 @@ from typing import Any, Callable, Sequence
 from controlagent.protocols import NO_LLM, paper_rows_apply
 from controleval import metrics
 from controleval.metrics import OVERALL, Stats
-from controleval.rundata import COLUMNS, SHORT, RunData, cell, load_run, reference_note, reference_rows
+from controleval.rundata import COLUMNS, SHORT, RunData, cell, load_run, md, reference_note, reference_rows
 from controleval.runner import RunError
 from controleval.tasks import ALL_TYPES, TASK_TYPES
 
@@ -35,7 +35,7 @@ class Comparison:
 
 def run_names(runs: Sequence[RunData]) -> list[str]:
     """Column names: each run directory's name, numbered where two share one."""
-    names = [r.path.name for r in runs]
+    names = [md(r.path.name) for r in runs]
     return [f"{n}#{i + 1}" if names.count(n) > 1 else n for i, n in enumerate(names)]
 
 
@@ -143,8 +143,8 @@ def render(runs: Sequence[RunData], paper: Sequence[str] = (), chart: Path | Non
     unknown = [name for name in paper if name not in metrics.PAPER_ASR]
     if unknown:
         raise RunError(f"no paper row {unknown[0]!r}; known: {', '.join(metrics.PAPER_ASR)}")
-    names = [f"{n} [{r.protocol}]" for n, r in zip(run_names(runs), runs)]
-    warnings = differences(runs) if warnings is None else warnings
+    names = [f"{n} [{md(r.protocol)}]" for n, r in zip(run_names(runs), runs)]
+    warnings = [*(r.warning for r in runs if r.warning), *differences(runs)] if warnings is None else warnings
     shown, wanted = _references(runs, paper)
     if not _controleval_only(runs):
         shown = []  # the paper has no rows for the engineering suite's families, nor an overall over them
@@ -155,14 +155,15 @@ def render(runs: Sequence[RunData], paper: Sequence[str] = (), chart: Path | Non
             "first design % | mean iterations | tokens/task | s/task |", "|" + "---|" * 15]
     for n, r, tab in zip(run_names(runs), runs, tables):
         m, s = r.manifest, tab[OVERALL]
-        info.append(f"| {n} | {m.get('method')} | {r.protocol} | {m.get('backend')} | {m.get('model')} | "
-                    f"{m.get('adapter') or '-'} | {(m.get('tasks') or {}).get('source')} | "
+        who = [m.get("method"), r.protocol, m.get("backend"), m.get("model"), m.get("adapter") or "-",
+               (m.get("tasks") or {}).get("source")]
+        info.append(f"| {n} | {' | '.join(md(v) for v in who)} | "
                     f"{len({row.trial for row in r.rows})} | {len(r.rows)} | {cell(s.asr)} | {cell(s.agsr)} | "
                     f"{cell(s.first_design)} | {cell(s.mean_iterations, 2)} | {cell(s.tokens_per_task, 0)} | "
                     f"{cell(s.seconds_per_task, 2)} |")
     parts = ["# ControlEval comparison", "\n".join(info)]
     if warnings:
-        parts.append("\n".join(f"> warning: {w}" for w in warnings))
+        parts.append("\n".join(f"> warning: {md(w)}" for w in warnings))
     note = reference_note(runs, shown, wanted)
     if note:
         parts.append(note)
@@ -242,7 +243,7 @@ def write_comparison(run_dirs: Sequence[str | Path], out: str | Path | None = No
     prepare_dir(out.parent)
     check_out_file(out)  # a FIFO, a device (/dev/null) or a directory is refused before anything is written
     check_out_file(out.with_suffix(".png"))
-    warnings = differences(runs)
+    warnings = [*(r.warning for r in runs if r.warning), *differences(runs)]
     chart = plot_asr(runs, out.with_suffix(".png"))
     text = render(runs, paper, chart, warnings)
     write_text(out, text)

@@ -20,7 +20,7 @@ import statistics
 from collections import defaultdict
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Iterable, Sequence
+from typing import Any, Collection, Iterable, Sequence
 
 from controlagent.requirements import Requirements, normalised_errors
 from controlagent.trace import read_trace
@@ -168,8 +168,10 @@ def trace_errors(path: Path) -> tuple[str, list[tuple[float | None, float | None
     return (task_type, out) if task_type is not None else None
 
 
-def error_curves(run_dir: str | Path) -> dict[str, dict[str, list[float | None]]]:
+def error_curves(run_dir: str | Path, names: Collection[str] | None = None) -> dict[str, dict[str, list[float | None]]]:
     """Mean normalised errors per iteration and type, from a run's traces (``docs/metrics.md``).
+
+    ``names``: only the trace files of these names (the rows a report counts); None: all.
 
     Each trace is extended to the longest in its type with its last value (0 once the
     design succeeded: the loop stopped there). The mean at an iteration is over the
@@ -177,6 +179,8 @@ def error_curves(run_dir: str | Path) -> dict[str, dict[str, list[float | None]]
     """
     per_type: dict[str, list[list[tuple[float | None, float | None]]]] = defaultdict(list)
     for path in sorted((Path(run_dir) / "traces").glob("*.jsonl")):
+        if names is not None and path.name not in names:
+            continue
         got = trace_errors(path)
         if got is not None and got[1]:
             per_type[got[0]].append(got[1])

@@ -22,7 +22,7 @@ from typing import Callable, Sequence
 from controlagent.outputs import check_out_file, prepare_dir, write_text
 from controleval import metrics
 from controleval.metrics import HEADINGS, OVERALL, Stats
-from controleval.rundata import COLUMNS, SHORT, RunData, cell, columns, load_run, reference_note, reference_rows
+from controleval.rundata import COLUMNS, SHORT, RunData, cell, columns, load_run, md, reference_note, reference_rows
 
 
 def _table(first: str, rows: Sequence[tuple[str, Sequence[str]]], cols: Sequence[str] = COLUMNS) -> str:
@@ -37,7 +37,7 @@ def _ours(runs: Sequence[RunData], pick: Callable[[Stats], float | None], field:
     out = []
     for run in runs:
         table = metrics.by_type(run.rows, field)
-        out.append((run.tagged, [cell(pick(table[c]) if c in table else None, digits) for c in cols]))
+        out.append((md(run.tagged), [cell(pick(table[c]) if c in table else None, digits) for c in cols]))
     return out
 
 
@@ -54,7 +54,9 @@ def _slug(text: str) -> str:
 
 def plot_errors(run: RunData, path: Path) -> Path | None:
     """Mean settling-time and phase-margin errors per iteration, one line per type (coinciding lines merged)."""
-    curves = metrics.error_curves(run.path)
+    from controleval.runner import trace_path
+
+    curves = metrics.error_curves(run.path, {trace_path(run.path, r.key).name for r in run.rows})
     if not curves:
         return None
     from controleval.charts import errors_chart, save
@@ -84,9 +86,13 @@ def render(runs: Sequence[RunData], plots: dict[str, list[tuple[str, Path]]] | N
     for r in runs:
         m = r.manifest
         trials = len({row.trial for row in r.rows})
-        info.append(f"| {r.path.name} | {m.get('method')} | {r.protocol} | {m.get('backend')} | {m.get('model')} | "
-                    f"{m.get('adapter') or '-'} | {trials} | {len(r.rows)} | {m.get('tasks', {}).get('source')} |")
+        values = [r.path.name, m.get("method"), r.protocol, m.get("backend"), m.get("model"), m.get("adapter") or "-",
+                  trials, len(r.rows), (m.get("tasks") or {}).get("source")]
+        info.append("| " + " | ".join(md(v) for v in values) + " |")
     parts.append("\n".join(info))
+    left_out = [r.warning for r in runs if r.warning]
+    if left_out:
+        parts.append("\n".join(f"> warning: {md(w)}" for w in left_out))
     cols = columns(runs)
     shown = reference_rows(runs) if cols == COLUMNS else []
     note = reference_note(runs, shown, list(metrics.PAPER_ASR)) if cols == COLUMNS else (
@@ -122,14 +128,21 @@ def render(runs: Sequence[RunData], plots: dict[str, list[tuple[str, Path]]] | N
         section = ["## Convergence\n\nNormalised errors (docs/metrics.md) averaged over the tasks of each type at every "
                    "iteration (a finished run keeps its last value), and the ASR each iteration budget would give."]
         for label, files in plots.items():
-            section.append(f"### {label}\n\n" + "\n\n".join(f"![{cap}]({p.name})" for cap, p in files))
+            section.append(f"### {md(label)}\n\n" + "\n\n".join(f"![{cap}]({p.name})" for cap, p in files))
         parts.append("\n\n".join(section))
     return "\n\n".join(parts) + "\n"
 
 
-def write_report(run_dirs: Sequence[str | Path], out: str | Path | None = None) -> Path:
-    """Write the markdown report (default ``RUNDIR/report.md``) and its PNG plots beside it."""
+def write_report(run_dirs: Sequence[str | Path], out: str | Path | None = None,
+                 warn: Callable[[str], None] | None = None) -> Path:
+    """Write the markdown report (default ``RUNDIR/report.md``) and its PNG plots beside it.
+
+    ``warn`` gets one line per run with rows its manifest did not ask for (left out).
+    """
     runs = [load_run(p) for p in run_dirs]
+    for run in runs:
+        if run.warning and warn is not None:
+            warn(run.warning)
     out = Path(out) if out is not None else runs[0].path / "report.md"
     prepare_dir(out.parent)
     check_out_file(out)

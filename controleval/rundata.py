@@ -15,6 +15,7 @@ from typing import Any, Sequence
 
 from controlagent.protocols import NO_LLM, PAPER, paper_rows_apply
 from controleval import metrics
+from controleval.membership import split_rows, warning
 from controleval.methods import Row
 from controleval.metrics import HEADINGS, OVERALL
 from controleval.runner import read_manifest, read_results
@@ -77,6 +78,7 @@ class RunData:
     path: Path
     manifest: dict[str, Any]
     rows: list[Row]
+    left_out: tuple[str, ...] = ()  # the rows the manifest did not ask for, one note each (membership)
 
     @property
     def label(self) -> str:
@@ -84,6 +86,11 @@ class RunData:
         who = "" if m.get("backend") in ("expert", "none") else f" ({m.get('model')}"
         who += f"+{m['adapter']}" if who and m.get("adapter") else ""
         return f"{self.path.name}: {m.get('method')}" + (who + ")" if who else "")
+
+    @property
+    def warning(self) -> str | None:
+        """One line naming the rows left out, or None."""
+        return warning(str(self.path / "results.jsonl"), self.left_out) if self.left_out else None
 
     @property
     def protocol(self) -> str:
@@ -121,9 +128,21 @@ def reference_note(runs: Sequence[RunData], shown: Sequence[str], wanted: Sequen
 
 
 def load_run(path: str | Path) -> RunData:
-    """Read a run directory (manifest and complete rows)."""
+    """Read a run directory: its manifest and the complete rows the manifest asked for
+    (the others are noted in :attr:`RunData.left_out`, see :mod:`controleval.membership`)."""
     path = Path(path)
-    return RunData(path, read_manifest(path), sorted(read_results(path).values(), key=lambda r: r.key))
+    manifest = read_manifest(path)
+    rows, left_out = split_rows(manifest, sorted(read_results(path).values(), key=lambda r: r.key))
+    return RunData(path, manifest, rows, tuple(left_out))
+
+
+def md(value: object) -> str:
+    r"""``value`` as text fit for one markdown table cell: ``|`` escaped, line breaks as spaces.
+
+    >>> md("a|b\nc")
+    'a\\|b c'
+    """
+    return " ".join(str(value).replace("\\", "\\\\").replace("|", "\\|").split())
 
 
 def cell(v: float | None, digits: int = 1) -> str:

@@ -50,6 +50,7 @@ from controlagent.limits import MAX_JOBS, MAX_TRIALS, MAX_WORKERS
 from controlagent.llm.runtime import physical_cores
 from controlagent.outputs import OutputError, open_fd, prepare_dir, write_text
 from controlagent.protocols import DEFAULT
+from controleval.membership import merged_ids
 from controleval.methods import Row, RunConfig, Solver
 from controleval.tasks import ALL_TYPES, ENGINEERING_TYPES, TASK_TYPES, Task, dumps_tasks, load_tasks
 
@@ -278,6 +279,7 @@ def build_manifest(config: RunConfig, task_set: TaskSet, selected: Mapping[str, 
         "seed": config.seed,
         "tasks": {"source": task_set.source, "sha256": digest},
         "task_counts": {t: len(v) for t, v in selected.items()},
+        "task_ids": {t: [task.id for task in v] for t, v in selected.items()},
         "versions": _versions(),
         "created": _now(),
         "commands": [],
@@ -475,7 +477,10 @@ def run(
             old = read_manifest(run_dir)
             _check_identity(old, manifest, run_dir)
             manifest = {**old, "task_counts": {**old.get("task_counts", {}), **manifest["task_counts"]},
+                        "task_ids": merged_ids(old.get("task_ids"), manifest["task_ids"]),
                         "versions": manifest["versions"]}
+            if manifest["task_ids"] is None:  # a run begun before ids were recorded: which it asked is unknown
+                del manifest["task_ids"]
         elif (run_dir / RESULTS).exists():
             raise RunError(f"{run_dir} has results but no {MANIFEST}; refusing to guess what made them")
         manifest["commands"] = [*manifest.get("commands", []),
