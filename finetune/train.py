@@ -14,7 +14,6 @@ import json
 import math
 import os
 import random
-import shutil
 import signal
 import sys
 import threading
@@ -26,8 +25,11 @@ from dataclasses import asdict, dataclass, field, fields
 from pathlib import Path
 from typing import Any, TextIO
 
-from controlagent.finetune.checkpoints import LAST, META, latest_checkpoint, save_checkpoint
+from controlagent.finetune.checkpoints import (LAST, META, check_targets, clean_stale, latest_checkpoint, remove_owned,
+                                              save_checkpoint)
 from controlagent.finetune.data import FinetuneError
+from controlagent.finetune.init_adapter import init_file as check_init
+from controlagent.finetune.init_adapter import resolve as resolve_init
 
 DEFAULT_TARGETS = ("q_proj", "k_proj", "v_proj", "o_proj")
 #: Third-party warnings that say nothing about the run; silenced inside :func:`train` only.
@@ -87,12 +89,11 @@ class Recipe:
             raise FinetuneError(f"{path}: unknown recipe key(s) {', '.join(unknown)}")
         recipe = cls(**flat)
         recipe.check(str(path))
-        for key in ("dataset", "out", "init_adapter"):
+        for key in ("dataset", "out"):
             value = getattr(recipe, key)
-            if key == "init_adapter" and not value.endswith(".gguf"):
-                continue  # a registry name, not a path
             if value and not Path(value).expanduser().is_absolute():
                 setattr(recipe, key, str((path.parent / value).resolve()))
+        recipe.init_adapter = resolve_init(recipe.init_adapter, path.parent)  # a registry name stays a name
         return recipe
 
 
@@ -312,25 +313,17 @@ def dataset_summary(path: str) -> dict[str, Any]:
             "examples": {k: (stats.get(k) or {}).get("examples") for k in ("train", "validation")}}
 
 
-def _init_file(recipe: Recipe) -> Path | None:
-    """The GGUF file of ``recipe.init_adapter``: a registered adapter's name or a path."""
-    if not recipe.init_adapter:
-        return None
-    path = Path(recipe.init_adapter).expanduser()
-    if path.suffix == ".gguf" or path.is_file():
-        if not path.is_file():
-            raise FinetuneError(f"init_adapter {recipe.init_adapter!r}: no such file")
-        return path
-    from controlagent.models import resolve_model
-
-    return Path(resolve_model(recipe.init_adapter).path)
+def init_file(recipe: Recipe) -> Path | None:
+    """The GGUF file of ``recipe.init_adapter`` (a registered adapter's name or a path), checked
+    against the recipe's rank, alpha and target modules (:func:`controlagent.finetune.init_adapter.init_file`)."""
+    return check_init(recipe.init_adapter, recipe.r, recipe.alpha, list(recipe.target_modules))
 
 
 def _init_record(recipe: Recipe) -> dict[str, Any] | None:
     """Which adapter a run started from (name and sha256), for the provenance."""
     from controlagent.file_checks import sha256_file
 
-    path = _init_file(recipe)
+    path = init_file(recipe)
     return {"adapter": recipe.init_adapter, "sha256": sha256_file(path)} if path else None
 
 
@@ -341,7 +334,7 @@ def initialise(model: Any, recipe: Recipe) -> None:
 
     from controlagent.finetune.export import adapter_state
 
-    path = _init_file(recipe)
+    path = init_file(recipe)
     if path is None:
         return
     state, alpha = adapter_state(path, architecture(model.config))
@@ -447,6 +440,7 @@ def train(recipe: Recipe, *, resume: bool = False, progress: TextIO | None | boo
     the end of the current step, saves ``checkpoint-last`` and raises ``KeyboardInterrupt``.
     """
     recipe.check()  # also the values a command line put over the recipe file's (--max-steps)
+    init_file(recipe)  # a missing or wrong init_adapter fails before any data or model loads
     with quiet_libraries():
         return _train(recipe, resume, sys.stderr if progress is True else (progress or None))
 
@@ -483,6 +477,11 @@ def _train(recipe: Recipe, resume: bool, progress: TextIO | None) -> Path:
         print(f"{why}: no validation loss", file=progress, flush=True)
 
     lr_factor(recipe, 0, 1)  # a bad schedule fails before the model loads
+    per_epoch = math.ceil(len(data) / (recipe.batch_size * world))
+    total = recipe.max_steps or max(1, math.ceil(per_epoch * recipe.epochs))
+    steps = [(p, p.name.removeprefix("checkpoint-")) for p in out.glob("checkpoint-*")]
+    replaced = [p for p, k in steps if k.isdigit() and 0 < int(k) < total and int(k) % recipe.checkpoint_every == 0]
+    check_targets([out / "final", out / LAST, *replaced])  # the folders this run would replace
     model, resolved = load_base(recipe.base)
     config = LoraConfig(r=recipe.r, lora_alpha=recipe.alpha, lora_dropout=recipe.dropout,
                         target_modules=list(recipe.target_modules), bias="none", task_type="CAUSAL_LM")
@@ -491,14 +490,12 @@ def _train(recipe: Recipe, resume: bool, progress: TextIO | None) -> Path:
     optimizer = torch.optim.AdamW(params, lr=recipe.lr, weight_decay=recipe.weight_decay)
 
     lengths = [len(d["input_ids"]) for d in data]
-    per_epoch = math.ceil(len(data) / (recipe.batch_size * world))
-    total = recipe.max_steps or max(1, math.ceil(per_epoch * recipe.epochs))
     step = 0
     history = History()
-    for stale in [*out.glob(".*.tmp"), *out.glob(".*.old")]:
-        shutil.rmtree(stale, ignore_errors=True)
-    if not resume:
-        shutil.rmtree(out / LAST, ignore_errors=True)  # an older run's interrupted state is not this run's
+    if main:
+        clean_stale(out)  # only the marked temporary folders of the kit's own interrupted saves
+        if not resume:
+            remove_owned(out / LAST)  # an older run's interrupted state is not this run's
     ck = latest_checkpoint(out) if resume else None
     if ck is not None:
         set_peft_model_state_dict(model, load_file(str(ck / "adapter_model.safetensors")))
