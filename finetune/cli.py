@@ -128,15 +128,19 @@ def data_command(
     floor: Optional[int] = typer.Option(None, "--floor", help="Repeat the training examples of a kind of move "
                                         "with fewer than N up to N (each at most 4 times), so a rare move is "
                                         "seen about as often as a common one."),
+    strict: bool = typer.Option(False, "--strict", help="Stop at the first malformed trace (exit 2) instead of "
+                                "skipping it with a warning naming its file and line."),
 ) -> None:
     """Build the chat-format SFT dataset from verified design traces of any agent.
 
     Traces of evaluation tasks (seed 0, the shipped files, the engineering suite) are refused.
+    A malformed trace is skipped with a warning naming its file and line (--strict: stops).
     """
     from controlagent.finetune.data import build_dataset
 
     stats = build_dataset(runs, out, include_failed=include_failed, validation=validation, seed=seed, keep=keep,
-                          balance=balance, floor=floor)
+                          balance=balance, floor=floor, strict=strict,
+                          warn=lambda line: typer.echo(line, err=True))
     typer.echo(json.dumps({k: stats[k] for k in ("train", "validation")}, indent=2))
 
 
@@ -175,11 +179,19 @@ def export_command(
     register_as: Optional[str] = typer.Option(None, "--register", help="Register the adapter under this name."),
     replace: bool = typer.Option(False, "--replace", help="Replace an existing user registry entry."),
     dtype: str = typer.Option("f16", "--dtype", help="Tensor type in the file: f16 or f32."),
+    force: bool = typer.Option(False, "--force", help="Replace an existing --out file and its provenance file "
+                               "(never the checkpoint's own files, its base model or another registered file)."),
 ) -> None:
-    """Write the LoRA as a GGUF adapter for llama.cpp (for --adapter, or llama.cpp's lora_path), with provenance."""
-    from controlagent.finetune.export import export, register, write_provenance
+    """Write the LoRA as a GGUF adapter for llama.cpp (for --adapter, or llama.cpp's lora_path), with provenance.
 
-    path = export(checkpoint, out, dtype)
+    An existing --out is refused unless --force; nothing is written before every check passed.
+    """
+    from controlagent.finetune.export import export, register, write_provenance
+    from controlagent.finetune.export_target import check_register
+
+    if register_as:
+        check_register(register_as, replace)
+    path = export(checkpoint, out, dtype, force=force, register_as=register_as)
     typer.echo(str(path))
     if register_as:
         register(register_as, path, checkpoint, replace=replace)

@@ -16,7 +16,7 @@ import sys
 from collections import Counter
 from dataclasses import dataclass
 from pathlib import Path
-from typing import TYPE_CHECKING, Any, Callable, Iterable, Iterator, Sequence, TextIO
+from typing import TYPE_CHECKING, Any, Callable, Iterable, Sequence, TextIO
 
 from controlagent.agents.loop import knob_values
 from controlagent.agents.rules import STEP_CONSTANTS, STEP_WORDS
@@ -25,9 +25,10 @@ from controlagent.arithmetic import slips
 from controlagent.brackets import false_brackets
 from controlagent.errors import ControlAgentError
 from controlagent.finetune.moves import design_text, move_kind
+from controlagent.finetune.sources import per_source, teacher_protocols, teacher_seeds
 from controlagent.protocols import DEFAULT, get as get_protocol
 from controlagent.steps import step_defects
-from controlagent.trace import read_trace
+from controlagent.finetune.traces import TraceDefect, read_records, unconfirmed
 
 if TYPE_CHECKING:
     from controlagent.plant import Plant
@@ -305,8 +306,13 @@ def refused_target(r: dict[str, Any], moves: Sequence[tuple[float, int]],
 
 
 def trajectory_from_trace(path: Path) -> Trajectory | None:
-    """One trace file as a trajectory; None when it is unfinished."""
-    records = list(read_trace(path))
+    """One trace file as a trajectory; None when it is unfinished.
+
+    Raises :class:`controlagent.finetune.traces.TraceDefect` (file and line) for a record
+    this kit does not write. An answer is a target only when the design the trace measured
+    confirms it (:func:`controlagent.finetune.traces.unconfirmed`), at every iteration.
+    """
+    records = read_records(path)
     finals = [r for r in records if r["kind"] == "final"]
     if not finals:
         return None  # an unfinished trajectory teaches nothing reliable
@@ -315,6 +321,7 @@ def trajectory_from_trace(path: Path) -> Trajectory | None:
     out = []
     iterations = [r for r in records if r["kind"] == "iteration"]
     read_move = _move_reader(_task_record(records))
+    problem = _task_problem(_task_record(records))
     moves: list[tuple[float, int]] = []  # the designs measured before the current one
     last: list[float] | None = None  # the knobs of the design measured last
     for r in iterations:
@@ -327,6 +334,8 @@ def trajectory_from_trace(path: Path) -> Trajectory | None:
             continue
         if r.get("teach") is False:
             continue  # a teacher's deliberate bad start: its prompt-answer pair is not a target
+        if unconfirmed(r, problem[0] if problem else None) is not None:
+            continue  # its text does not give the design the trace measured (edited after the run?)
         if refused_target(r, earlier, before):
             continue  # a wrong step, a false bracket or an unmeasured answer: not a target
         msgs = [{"role": m["role"], "content": m["content"]} for m in r["messages"]]
@@ -466,31 +475,34 @@ def _stats(examples: Sequence[Example]) -> dict[str, Any]:
     }
 
 
-def _manifests(run_dirs: Sequence[str | Path]) -> Iterator[dict[str, Any]]:
-    for d in run_dirs:
-        for manifest in [Path(d) / "manifest.json", *Path(d).glob("*/manifest.json")] if Path(d).is_dir() else []:
-            if manifest.is_file():
-                yield json.loads(manifest.read_text("utf-8"))
+def read_trajectories(files: Sequence[Path], strict: bool = False,
+                      warn: Callable[[str], None] | None = None) -> tuple[list[Trajectory], list[str]]:
+    """(the finished trajectories of ``files``, one ``FILE:LINE: why`` per malformed trace skipped).
 
-
-def teacher_seeds(run_dirs: Sequence[str | Path]) -> list[int]:
-    """Generator seeds of the task sets behind these runs (from their manifests)."""
-    seeds = set()
-    for m in _manifests(run_dirs):
-        source = m.get("tasks", {}).get("source", "")
-        if source.startswith("generated-seed-"):
-            seeds.add(int(source.removeprefix("generated-seed-")))
-    return sorted(seeds)
-
-
-def teacher_protocols(run_dirs: Sequence[str | Path]) -> list[str]:
-    """The protocols the traces behind these runs were made in (older runs: assisted)."""
-    return sorted({m.get("protocol", DEFAULT.name) for m in _manifests(run_dirs)})
+    A trace holding a record this kit does not write is skipped whole (its other records
+    cannot be trusted either) with a warning through ``warn`` (default: stderr); with
+    ``strict`` the first one stops the build (FinetuneError).
+    """
+    say = warn or (lambda line: print(line, file=sys.stderr, flush=True))
+    finished, skipped = [], []
+    for path in files:
+        try:
+            t = trajectory_from_trace(path)
+        except TraceDefect as exc:
+            if strict:
+                raise FinetuneError(f"{exc} (--strict stops at a malformed trace)") from None
+            skipped.append(str(exc))
+            say(f"warning: {exc}; this trace is skipped")
+            continue
+        if t is not None:
+            finished.append(t)
+    return finished, skipped
 
 
 def build_dataset(run_dirs: Sequence[str | Path], out: str | Path, *, include_failed: bool = False,
                   validation: float = 0.1, seed: int = 0, keep: str = "shortest",
-                  balance: int | None = None, floor: int | None = None) -> dict[str, Any]:
+                  balance: int | None = None, floor: int | None = None, strict: bool = False,
+                  warn: Callable[[str], None] | None = None) -> dict[str, Any]:
     """Write a ``datasets.DatasetDict`` (train, validation) to `out` plus ``out/stats.json``.
 
     Kept: trajectories that succeeded and that Python verified again from the trace
@@ -498,12 +510,14 @@ def build_dataset(run_dirs: Sequence[str | Path], out: str | Path, *, include_fa
     and kind of start (:func:`shortest`). With ``balance``, at most that many training
     examples of each kind of move, and with ``floor`` rare kinds repeated up to that many
     (:func:`balance_moves`; validation keeps every one, once). Traces of evaluation tasks are refused.
+    A malformed trace is skipped with a warning, or stops the build with ``strict``
+    (:func:`read_trajectories`); ``stats.json`` lists those skipped.
     """
     if keep not in ("shortest", "all"):
         raise FinetuneError(f"--keep must be 'shortest' or 'all', got {keep!r}")
     check_balance(balance, floor)  # before any trace is read
     files = trace_files(run_dirs)
-    finished = [t for t in map(trajectory_from_trace, files) if t is not None]
+    finished, skipped = read_trajectories(files, strict, warn)
     check_contamination(finished)
     good = [t for t in finished if t.verified or include_failed]
     kept = shortest(good) if keep == "shortest" else good
@@ -518,31 +532,17 @@ def build_dataset(run_dirs: Sequence[str | Path], out: str | Path, *, include_fa
     examples_to_dataset(train, val).save_to_disk(str(out))
     stats = {
         "teacher_seeds": teacher_seeds(run_dirs), "protocols": teacher_protocols(run_dirs),
-        "trace_files": len(files), "trajectories": {"finished": len(finished), "verified": sum(t.verified for t in finished),
-                                     "kept": len(kept)},
+        "trace_files": len(files), "skipped_traces": skipped,
+        "trajectories": {"finished": len(finished), "verified": sum(t.verified for t in finished), "kept": len(kept)},
         "keep": keep, "examples_before_dedup": len(raw), "include_failed": include_failed,
         "balance": balance, "floor": floor, "train_moves": {"before": dict(moves.most_common()),
                                             "after": dict(Counter(move_kind(e.answer) for e in train).most_common())},
         "validation_fraction": validation, "seed": seed,
-        "sources": sorted({str(Path(d).resolve()) for d in run_dirs}), "per_source": _per_source(run_dirs, kept),
+        "sources": sorted({str(Path(d).resolve()) for d in run_dirs}), "per_source": per_source(run_dirs, kept),
         "all": _stats(examples), "train": _stats(train), "validation": _stats(val),
     }
     (Path(out) / "stats.json").write_text(json.dumps(stats, indent=2) + "\n", encoding="utf-8")
     return stats
-
-
-def _per_source(run_dirs: Sequence[str | Path], kept: Sequence[Trajectory]) -> dict[str, dict[str, Any]]:
-    """For each run directory given: its method, backend, model, adapter, protocol and the trajectories kept."""
-    out: dict[str, dict[str, Any]] = {}
-    for d in run_dirs:
-        root = Path(d).resolve()
-        manifests = list(_manifests([d]))
-        out[str(root)] = {
-            "agents": sorted({json.dumps({k: m.get(k) for k in ("method", "backend", "model", "adapter", "protocol")},
-                                         sort_keys=True) for m in manifests}),
-            "kept": sum(1 for t in kept if t.examples and Path(t.examples[0].source).resolve().is_relative_to(root)),
-        }
-    return out
 
 
 def examples_to_dataset(train: Sequence[Example], val: Sequence[Example]) -> Any:

@@ -17,6 +17,7 @@ from typing import Any
 
 from controlagent.finetune.checkpoints import META
 from controlagent.finetune.data import FinetuneError
+from controlagent.finetune.export_target import provenance_path
 from controlagent.protocols import DEFAULT
 
 MODULES = {
@@ -112,22 +113,41 @@ def adapter_state(adapter: str | Path, arch: dict[str, Any]) -> tuple[dict[str, 
     return state, alpha
 
 
-def export(checkpoint: str | Path, out: str | Path, dtype: str = "f16") -> Path:
-    """Write the GGUF adapter (tensors in ``f16``, the default, or ``f32``); returns its path."""
+def export(checkpoint: str | Path, out: str | Path, dtype: str = "f16", *, force: bool = False,
+           register_as: str | None = None) -> Path:
+    """Write the GGUF adapter (tensors in ``f16``, the default, or ``f32``); returns its path.
+
+    ``out`` is checked first (:func:`controlagent.finetune.export_target.check_target`): an
+    existing file is replaced only with ``force``, and never the checkpoint's own files, its
+    base model or another registered file. The file is written beside ``out`` and renamed
+    over it, so a failed export leaves what was there.
+    """
     import gguf
-    import numpy as np
+
+    from controlagent.finetune.export_target import check_target, replace_atomically
+    from controlagent.models import resolve_model
 
     if dtype not in ("f16", "f32"):
         raise FinetuneError(f"adapter dtype must be f16 or f32, got {dtype!r}")
-
-    from controlagent.models import resolve_model
-
     checkpoint, out = Path(checkpoint), Path(out)
     tensors, config, meta = lora_tensors(checkpoint)
-    arch_name = gguf.GGUFReader(str(resolve_model(meta["base"]).path)).get_field("general.architecture")
+    base = resolve_model(meta["base"])
+    check_target(checkpoint, out, force=force, register_as=register_as, base=base.path)
+    arch_name = gguf.GGUFReader(str(base.path)).get_field("general.architecture")
     arch = bytes(arch_name.parts[arch_name.data[0]]).decode() if arch_name else "llama"
     out.parent.mkdir(parents=True, exist_ok=True)
-    writer = gguf.GGUFWriter(str(out), arch=arch)
+    with replace_atomically(out) as tmp:
+        _write_gguf(tmp, arch, config, meta, tensors, dtype)
+    return out
+
+
+def _write_gguf(path: Path, arch: str, config: dict[str, Any], meta: dict[str, Any], tensors: dict[str, Any],
+                dtype: str) -> None:
+    """The GGUF adapter file itself (:func:`export` picks the path)."""
+    import gguf
+    import numpy as np
+
+    writer = gguf.GGUFWriter(str(path), arch=arch)
     writer.add_string("general.type", "adapter")
     writer.add_string("adapter.type", "lora")
     writer.add_float32("adapter.lora.alpha", float(config["lora_alpha"]))
@@ -139,7 +159,6 @@ def export(checkpoint: str | Path, out: str | Path, dtype: str = "f16") -> Path:
     writer.write_kv_data_to_file()
     writer.write_tensors_to_file()
     writer.close()
-    return out
 
 
 def portable(value: Any) -> Any:
@@ -183,14 +202,12 @@ def provenance(name: str, adapter: str | Path, checkpoint: str | Path) -> dict[s
             "init_adapter": meta.get("init_adapter"), "dataset": meta["dataset"]})
 
 
-def provenance_path(adapter: str | Path) -> Path:
-    """The provenance file kept beside an adapter: ``NAME.provenance.json``."""
-    return Path(adapter).with_suffix(".provenance.json")
-
-
 def write_provenance(name: str, adapter: str | Path, checkpoint: str | Path) -> dict[str, Any]:
+    """Write ``NAME.provenance.json`` beside the adapter (atomically; a symlink there is replaced, not followed)."""
+    from controlagent.outputs import write_text
+
     record = provenance(name, adapter, checkpoint)
-    provenance_path(adapter).write_text(json.dumps(record, indent=2) + "\n", "utf-8")
+    write_text(provenance_path(adapter), json.dumps(record, indent=2) + "\n")
     return record
 
 

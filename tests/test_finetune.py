@@ -86,16 +86,28 @@ def test_perturbed_share_is_exact_and_seeded() -> None:
         perturbed_tasks(tasks, 1.5, 1)
 
 
+def measured(plant: dict, knobs: list[float]) -> dict | None:
+    """The controller the loop measured for ``knobs`` on ``plant`` (as a trace records it)."""
+    from controlagent.loopshape import loop_shaping
+    from controlagent.plant import Plant
+
+    return loop_shaping(Plant.from_coeffs(plant["num"], plant["den"], plant.get("delay", 0.0)), *knobs).to_dict()
+
+
 def test_an_answer_with_a_wrong_written_step_is_not_a_target(tmp_path: Path) -> None:
     from controlagent.finetune.data import trajectory_from_trace
     from controlagent.trace import TraceWriter
 
-    chat = [{"role": "user", "content": "Plant: G(s) = 5/(s + 2)"}]
+    chat = [{"role": "user", "content": "Plant: G(s) = 5/(s + 2)\nTried: #1 [0.45, 3]"}]
+    plant = {"num": [5.0], "den": [1.0, 2.0], "delay": 0.0}
     with TraceWriter(tmp_path / "t.jsonl") as tw:
+        tw.write("task", task="t", type="x", id=0, plant=plant,
+                 requirements={"phase_margin_min": 60, "settling_time_min": 0.1, "settling_time_max": 5.0,
+                               "steadystate_error_max": 1e-4})
         for k, design in enumerate(["slow: 2*0.4 = 0.9", "slow: 2*0.45 = 0.9"], 1):
             answer = {"design": design, "parameter": [0.9, 3.0]}
             tw.write("iteration", task="t", agent=1, iteration=k, messages=chat, raw_answer=json.dumps(answer),
-                     parsed=answer)
+                     parsed=answer, parameter=answer["parameter"], controller=measured(plant, [0.9, 3.0]))
         tw.write("final", task="t", success=True)
     t = trajectory_from_trace(tmp_path / "t.jsonl")
     assert t is not None and t.iterations == 2
@@ -121,7 +133,8 @@ def test_a_false_bracket_a_wrong_way_or_an_unmeasured_answer_is_not_a_target(tmp
         for k, (design, knobs, metrics, error) in enumerate(steps, 1):
             answer = {"design": design, "parameter": knobs}
             tw.write("iteration", task="t", agent=1, iteration=k, messages=chat, raw_answer=json.dumps(answer),
-                     parsed=answer, parameter=knobs, metrics=metrics, error=error)
+                     parsed=answer, parameter=knobs, metrics=metrics, error=error,
+                     controller=None if error else measured({"num": [19.95], "den": [1, 0.3897]}, knobs))
         tw.write("final", task="t", success=True)
     t = trajectory_from_trace(tmp_path / "t.jsonl")
     assert t is not None and t.iterations == 6
@@ -144,7 +157,8 @@ def test_steps_that_do_not_give_the_knobs_or_use_numbers_from_nowhere_are_not_ta
         for k, (design, knobs, ts) in enumerate(steps, 1):
             answer = {"design": design, "parameter": knobs}
             tw.write("iteration", task="t", agent=2, iteration=k, messages=chat, raw_answer=json.dumps(answer),
-                     parsed=answer, parameter=knobs, metrics={"stable": True, "settling_time": ts}, error=None)
+                     parsed=answer, parameter=knobs, metrics={"stable": True, "settling_time": ts}, error=None,
+                     controller=measured({"num": [0.6], "den": [1, -15]}, knobs))
         tw.write("final", task="t", success=True)
     t = trajectory_from_trace(tmp_path / "t.jsonl")
     assert [json.loads(e.answer)["parameter"] for e in t.examples] == [[480.0, 30.0], [300.0, 3.0]]

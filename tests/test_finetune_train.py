@@ -18,6 +18,9 @@ from typing import Any
 
 import pytest
 from llm_fixtures import SMOLLM2, needs_llama_cpp
+from typer.testing import CliRunner
+
+from controlagent.cli import app
 
 for _module in ("torch", "transformers", "peft", "datasets", "safetensors"):
     pytest.importorskip(_module)
@@ -190,3 +193,115 @@ def test_a_segment_records_how_its_dataset_was_balanced(tmp_path: Path) -> None:
     assert (summary["balance"], summary["floor"], summary["examples"]) == (200, 200, {"train": 7, "validation": 2})
     assert "all" not in summary and T.dataset_summary(str(tmp_path / "none")) == {
         "path": str(tmp_path / "none"), "examples": {"train": None, "validation": None}}
+
+
+# ----------------------------------------------------------------------------- nothing of the user's is lost
+
+def test_training_never_removes_a_folder_it_did_not_write(dataset: Path, tmp_path: Path,
+                                                          monkeypatch: pytest.MonkeyPatch) -> None:
+    from controlagent.finetune import checkpoints as C
+
+    out = tmp_path / "out"
+    files = {out / ".cache.old" / "data.txt": "mine", out / ".notes.tmp" / "n.txt": "mine too",
+             out / "checkpoint-last" / "user.txt": "keep me", out / ".final.old" / "x": "and me"}
+    for path, text in files.items():
+        path.parent.mkdir(parents=True, exist_ok=True)
+        path.write_text(text)
+    loads: list[str] = []
+    monkeypatch.setattr(T, "load_base", lambda name: loads.append(name) or tiny_base(name))
+    with pytest.raises(C.CheckpointError, match=r"checkpoint-last holds files no save writes \(user.txt\)"):
+        T.train(_recipe(dataset, out, max_steps=2), progress=False)
+    assert loads == [] and {p: p.read_text() for p in files} == files  # refused before the model loaded
+
+    kept = out.parent / "moved-away"
+    (out / "checkpoint-last").rename(kept)
+    stale = out / f".final.abc{C.TMP_SUFFIX}"  # the kit's own leftover of an interrupted save
+    stale.mkdir()
+    (stale / C.MARKER).write_text("")
+    final = T.train(_recipe(dataset, out, max_steps=2), progress=False)
+    assert loads == [SMOLLM2] and not stale.exists() and C.owned(final)
+    assert {p: p.read_text() for p in files if "checkpoint-last" not in str(p)} == \
+        {p: t for p, t in files.items() if "checkpoint-last" not in str(p)}
+
+    (final / "notes.md").write_text("my notes on this run")
+    result = CliRunner().invoke(app, ["finetune", "train", "--config", str(_recipe_file(dataset, out))])
+    assert result.exit_code == 2 and result.output.count("\n") == 1 and "notes.md" in result.output, result.output
+    assert (final / "notes.md").read_text() == "my notes on this run" and len(loads) == 1
+
+
+def _recipe_file(dataset: Path, out: Path) -> Path:
+    path = out.parent / "recipe.toml"
+    path.write_text(f'base = "{SMOLLM2}"\ndataset = "{dataset}"\nout = "{out}"\nmax_steps = 2\nmax_len = 768\n'
+                    "[lora]\nr = 2\nalpha = 4.0\n[train]\nbatch_size = 2\n")
+    return path
+
+
+@pytest.fixture(scope="module")
+def trained(dataset: Path, tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """A finished two-step checkpoint of the tiny model (its base: the real SmolLM2 GGUF)."""
+    with pytest.MonkeyPatch.context() as patch:
+        patch.setattr(T, "load_base", tiny_base)
+        return T.train(_recipe(dataset, tmp_path_factory.mktemp("trained") / "out", max_steps=2), progress=False)
+
+
+def _export(*args: str) -> Any:
+    result = CliRunner().invoke(app, ["finetune", "export", *args])
+    assert "Traceback" not in result.output, result.output
+    return result
+
+
+def _digests(folder: Path) -> dict[str, str]:
+    from controlagent.file_checks import sha256_file
+
+    return {p.name: sha256_file(p) for p in sorted(folder.iterdir()) if p.is_file()}
+
+
+def test_export_refuses_an_existing_out_unless_forced(trained: Path, isolated_home: Path) -> None:
+    out = isolated_home / "a.gguf"
+    assert _export(str(trained), "--out", str(out)).exit_code == 0
+    side = out.with_suffix(".provenance.json")
+    out.write_bytes(b"a user's file")
+    side.write_text("a user's provenance")
+    again = _export(str(trained), "--out", str(out))
+    assert again.exit_code == 2 and again.output.count("\n") == 1 and "add --force" in again.output, again.output
+    assert out.read_bytes() == b"a user's file" and side.read_text() == "a user's provenance"
+    out.unlink()  # the provenance file alone is a user's file too
+    assert _export(str(trained), "--out", str(out)).exit_code == 2 and not out.exists()
+    forced = _export(str(trained), "--out", str(out), "--force")
+    assert forced.exit_code == 0 and out.read_bytes()[:4] == b"GGUF" and json.loads(side.read_text())["name"] == "a"
+    assert not [p for p in out.parent.iterdir() if p.name.startswith(".")]  # no temporary file left
+
+
+def test_export_never_writes_into_its_input_or_through_a_link(trained: Path, isolated_home: Path) -> None:
+    before = _digests(trained)
+    for target in (trained / "adapter_model.safetensors", trained / "new.gguf", trained):
+        result = _export(str(trained), "--out", str(target), "--force")
+        assert result.exit_code == 2 and result.output.count("\n") == 1, result.output
+        assert "inside the checkpoint" in result.output or "is a folder" in result.output, result.output
+    assert _digests(trained) == before and not (trained / "new.gguf").exists()
+    link = isolated_home / "dangling.gguf"
+    link.symlink_to(isolated_home / "nowhere" / "x.gguf")
+    result = _export(str(trained), "--out", str(link))
+    assert result.exit_code == 2 and "symbolic link" in result.output and "does not exist" in result.output
+    assert "File exists" not in result.output and not (isolated_home / "nowhere").exists()
+
+
+def test_export_keeps_registered_and_shipped_files_whole(trained: Path, isolated_home: Path) -> None:
+    from controlagent.file_checks import sha256_file
+    from controlagent.models import load_registry, locate
+
+    out = isolated_home / "mine.gguf"
+    assert _export(str(trained), "--out", str(out), "--register", "mine").exit_code == 0
+    digest = sha256_file(out)
+    result = _export(str(trained), "--out", str(out), "--force", "--dtype", "f32")
+    assert result.exit_code == 2 and "registered adapter 'mine'" in result.output, result.output
+    assert sha256_file(out) == digest
+    verify = CliRunner().invoke(app, ["models", "verify", "mine"])
+    assert verify.exit_code == 0, verify.output
+    again = _export(str(trained), "--out", str(out), "--force", "--dtype", "f32", "--register", "mine", "--replace")
+    assert again.exit_code == 0 and sha256_file(out) != digest, again.output
+    assert CliRunner().invoke(app, ["models", "verify", "mine"]).exit_code == 0
+    shipped = locate(load_registry().get("controlagent-smollm2-135m"))
+    kept = sha256_file(shipped)
+    result = _export(str(trained), "--out", str(shipped), "--force")
+    assert result.exit_code == 2 and "shipped" in result.output and sha256_file(shipped) == kept, result.output
