@@ -60,6 +60,20 @@ def check_out_file(path: str | os.PathLike[str]) -> Path:
     return target
 
 
+def check_folder(path: str | os.PathLike[str], what: str = "output folder") -> Path:
+    """Refuse a folder path that exists as something else or is a dangling symbolic link
+    (whose ``mkdir`` would only say "File exists"); a missing folder is fine (created later)."""
+    out = Path(path)
+    for p in (out, *out.parents):
+        if p.is_symlink() and not p.exists():
+            raise OutputError(f"{what} {out}: {p} is a symbolic link to {os.readlink(p)}, which does not exist")
+        if p.exists():
+            if not p.is_dir():
+                raise OutputError(f"{what} {out}: {p} exists and is not a folder")
+            break
+    return out
+
+
 def prepare_dir(path: str | os.PathLike[str], what: str = "output directory") -> Path:
     """Create ``path`` (with parents) and check that files can be created in it."""
     out = Path(path)

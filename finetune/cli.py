@@ -6,6 +6,7 @@ Heavy libraries (torch, transformers, peft, datasets) are imported inside the co
 from __future__ import annotations
 
 import json
+import os
 from pathlib import Path
 from typing import Callable, Iterable, List, Optional
 
@@ -130,6 +131,8 @@ def data_command(
                                         "seen about as often as a common one."),
     strict: bool = typer.Option(False, "--strict", help="Stop at the first malformed trace (exit 2) instead of "
                                 "skipping it with a warning naming its file and line."),
+    force: bool = typer.Option(False, "--force", help="Replace an older dataset at --out (never a folder holding "
+                               "other files)."),
 ) -> None:
     """Build the chat-format SFT dataset from verified design traces of any agent.
 
@@ -139,7 +142,7 @@ def data_command(
     from controlagent.finetune.data import build_dataset
 
     stats = build_dataset(runs, out, include_failed=include_failed, validation=validation, seed=seed, keep=keep,
-                          balance=balance, floor=floor, strict=strict,
+                          balance=balance, floor=floor, strict=strict, force=force,
                           warn=lambda line: typer.echo(line, err=True))
     typer.echo(json.dumps({k: stats[k] for k in ("train", "validation")}, indent=2))
 
@@ -162,9 +165,9 @@ def train_command(
         if max_steps is not None:
             recipe.max_steps = max_steps
         if out is not None:
-            recipe.out = str(out.resolve())
+            recipe.out = os.path.abspath(out)
         if dataset is not None:
-            recipe.dataset = str(dataset.resolve())
+            recipe.dataset = os.path.abspath(dataset)
         typer.echo(str(train(recipe, resume=resume)))
     except KeyboardInterrupt:
         typer.echo("interrupted; continue with the same command and --resume", err=True)

@@ -24,6 +24,7 @@ from controlagent.agents.specs import AGENTS
 from controlagent.arithmetic import slips
 from controlagent.brackets import false_brackets
 from controlagent.errors import ControlAgentError
+from controlagent.finetune import dataset_out
 from controlagent.finetune.moves import design_text, move_kind
 from controlagent.finetune.sources import per_source, teacher_protocols, teacher_seeds
 from controlagent.protocols import DEFAULT, get as get_protocol
@@ -502,7 +503,7 @@ def read_trajectories(files: Sequence[Path], strict: bool = False,
 def build_dataset(run_dirs: Sequence[str | Path], out: str | Path, *, include_failed: bool = False,
                   validation: float = 0.1, seed: int = 0, keep: str = "shortest",
                   balance: int | None = None, floor: int | None = None, strict: bool = False,
-                  warn: Callable[[str], None] | None = None) -> dict[str, Any]:
+                  warn: Callable[[str], None] | None = None, force: bool = False) -> dict[str, Any]:
     """Write a ``datasets.DatasetDict`` (train, validation) to `out` plus ``out/stats.json``.
 
     Kept: trajectories that succeeded and that Python verified again from the trace
@@ -511,11 +512,14 @@ def build_dataset(run_dirs: Sequence[str | Path], out: str | Path, *, include_fa
     examples of each kind of move, and with ``floor`` rare kinds repeated up to that many
     (:func:`balance_moves`; validation keeps every one, once). Traces of evaluation tasks are refused.
     A malformed trace is skipped with a warning, or stops the build with ``strict``
-    (:func:`read_trajectories`); ``stats.json`` lists those skipped.
+    (:func:`read_trajectories`); ``stats.json`` lists those skipped. An ``out`` holding anything
+    is replaced only with ``force`` and only when it is an older build
+    (:mod:`controlagent.finetune.dataset_out`).
     """
     if keep not in ("shortest", "all"):
         raise FinetuneError(f"--keep must be 'shortest' or 'all', got {keep!r}")
     check_balance(balance, floor)  # before any trace is read
+    dataset_out.check_out(Path(out), force)
     files = trace_files(run_dirs)
     finished, skipped = read_trajectories(files, strict, warn)
     check_contamination(finished)
@@ -529,7 +533,6 @@ def build_dataset(run_dirs: Sequence[str | Path], out: str | Path, *, include_fa
     moves = Counter(move_kind(e.answer) for e in train)
     if balance is not None or floor is not None:
         train = balance_moves(train, balance, seed, floor)
-    examples_to_dataset(train, val).save_to_disk(str(out))
     stats = {
         "teacher_seeds": teacher_seeds(run_dirs), "protocols": teacher_protocols(run_dirs),
         "trace_files": len(files), "skipped_traces": skipped,
@@ -541,7 +544,7 @@ def build_dataset(run_dirs: Sequence[str | Path], out: str | Path, *, include_fa
         "sources": sorted({str(Path(d).resolve()) for d in run_dirs}), "per_source": per_source(run_dirs, kept),
         "all": _stats(examples), "train": _stats(train), "validation": _stats(val),
     }
-    (Path(out) / "stats.json").write_text(json.dumps(stats, indent=2) + "\n", encoding="utf-8")
+    dataset_out.save(examples_to_dataset(train, val), json.dumps(stats, indent=2) + "\n", Path(out), force)
     return stats
 
 

@@ -54,6 +54,9 @@ def _link(out: Path) -> str:
 def check_target(checkpoint: Path, out: Path, *, force: bool = False, register_as: str | None = None,
                  base: Path | None = None) -> None:
     """Refuse an ``--out`` that export must not write (ExportTargetError, one line)."""
+    from controlagent.outputs import check_folder
+
+    check_folder(out.parent, "--out's folder")
     side = provenance_path(out)
     for path in (out, side):
         if path.is_symlink():

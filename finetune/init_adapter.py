@@ -8,6 +8,7 @@ file's header alone, so a wrong one is refused before the base model loads, not 
 
 from __future__ import annotations
 
+import os
 import re
 from pathlib import Path
 from controlagent.errors import ControlAgentError
@@ -31,7 +32,7 @@ def resolve(value: str, folder: Path) -> str:
     if not value or not is_path(value):
         return value
     path = Path(value).expanduser()
-    return str(path if path.is_absolute() else (folder / path).resolve())
+    return str(path if path.is_absolute() else os.path.abspath(folder / path))
 
 
 def init_file(init_adapter: str, r: int | None = None, alpha: float | None = None,

@@ -30,6 +30,7 @@ from controlagent.finetune.checkpoints import (LAST, META, check_targets, clean_
 from controlagent.finetune.data import FinetuneError
 from controlagent.finetune.init_adapter import init_file as check_init
 from controlagent.finetune.init_adapter import resolve as resolve_init
+from controlagent.outputs import check_folder
 
 DEFAULT_TARGETS = ("q_proj", "k_proj", "v_proj", "o_proj")
 #: Third-party warnings that say nothing about the run; silenced inside :func:`train` only.
@@ -91,8 +92,8 @@ class Recipe:
         recipe.check(str(path))
         for key in ("dataset", "out"):
             value = getattr(recipe, key)
-            if value and not Path(value).expanduser().is_absolute():
-                setattr(recipe, key, str((path.parent / value).resolve()))
+            if value and not Path(value).expanduser().is_absolute():  # links kept: a dangling one is named later
+                setattr(recipe, key, os.path.abspath(path.parent / value))
         recipe.init_adapter = resolve_init(recipe.init_adapter, path.parent)  # a registry name stays a name
         return recipe
 
@@ -464,7 +465,7 @@ def _train(recipe: Recipe, resume: bool, progress: TextIO | None) -> Path:
     progress = progress if main else None
     torch.set_num_threads(max(1, _threads() // world))
     device = acc.device if acc else ("cuda" if torch.cuda.is_available() else "cpu")
-    out = Path(recipe.out)
+    out = check_folder(recipe.out, "training out folder")
     out.mkdir(parents=True, exist_ok=True)
 
     renderer = PromptRenderer(recipe.base)

@@ -284,6 +284,11 @@ def test_export_never_writes_into_its_input_or_through_a_link(trained: Path, iso
     result = _export(str(trained), "--out", str(link))
     assert result.exit_code == 2 and "symbolic link" in result.output and "does not exist" in result.output
     assert "File exists" not in result.output and not (isolated_home / "nowhere").exists()
+    folder = isolated_home / "dangling-folder"
+    folder.symlink_to(isolated_home / "elsewhere")
+    result = _export(str(trained), "--out", str(folder / "x.gguf"))
+    assert result.exit_code == 2 and "which does not exist" in result.output, result.output
+    assert "File exists" not in result.output and not (isolated_home / "elsewhere").exists()
 
 
 def test_export_keeps_registered_and_shipped_files_whole(trained: Path, isolated_home: Path) -> None:

@@ -142,3 +142,16 @@ def test_a_bad_init_adapter_fails_before_any_data_or_model_loads(tmp_path: Path,
     assert result.exit_code == 2 and "Traceback" not in result.output, result.output
     assert result.output.count("\n") == 1 and result.output.startswith("error: init_adapter"), result.output
     assert re.search(why, result.output), result.output
+
+
+def test_a_dangling_link_or_a_file_as_out_gets_a_sentence_not_file_exists(tmp_path: Path) -> None:
+    (tmp_path / "dangling").symlink_to(tmp_path / "nowhere")
+    (tmp_path / "a-file").write_text("x")
+    for out, why in (("dangling", "is a symbolic link to .*nowhere, which does not exist"),
+                     ("a-file/sub", "a-file exists and is not a folder")):
+        config = tmp_path / "recipe.toml"
+        config.write_text(f'base = "smollm2-135m-instruct"\ndataset = "data"\nout = "{out}"\n')
+        result = runner.invoke(app, ["finetune", "train", "--config", str(config)])
+        assert result.exit_code == 2 and result.output.count("\n") == 1, result.output
+        assert re.search(why, result.output) and "File exists" not in result.output, result.output
+    assert not (tmp_path / "nowhere").exists()

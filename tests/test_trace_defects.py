@@ -125,3 +125,31 @@ def test_an_answer_edited_after_the_run_is_not_a_training_target(teacher_run: Pa
 
     answers = {row["messages"][-1]["content"] for row in datasets.load_from_disk(str(tmp_path / "d"))["train"]}
     assert answers and not answers & set(forged) and stats["all"]["examples"] == sum(clean) - 3
+
+
+def test_data_replaces_only_its_own_older_build_and_only_with_force(teacher_run: Path, tmp_path: Path) -> None:
+    out = tmp_path / "d"
+    out.mkdir()
+    (out / "notes.txt").write_text("a user's notes")
+    (out / "stats.json").write_text("a user's stats")
+    refused = runner.invoke(app, ["finetune", "data", str(teacher_run), "--out", str(out), "--force"])
+    assert refused.exit_code == 2 and refused.output.count("\n") == 1 and "notes.txt" in refused.output
+    assert (out / "stats.json").read_text() == "a user's stats" and sorted(p.name for p in out.iterdir()) == \
+        ["notes.txt", "stats.json"]
+    (out / "notes.txt").unlink()
+    (out / "stats.json").unlink()
+    assert runner.invoke(app, ["finetune", "data", str(teacher_run), "--out", str(out)]).exit_code == 0  # empty: fine
+    first = (out / "stats.json").read_text()
+    again = runner.invoke(app, ["finetune", "data", str(teacher_run), "--out", str(out), "--seed", "4"])
+    assert again.exit_code == 2 and "add --force" in again.output and (out / "stats.json").read_text() == first
+    forced = runner.invoke(app, ["finetune", "data", str(teacher_run), "--out", str(out), "--seed", "4", "--force"])
+    assert forced.exit_code == 0 and json.loads((out / "stats.json").read_text())["seed"] == 4, forced.output
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["d"]  # no temporary folder left beside it
+
+
+def test_data_into_a_dangling_link_is_refused_with_a_sentence(teacher_run: Path, tmp_path: Path) -> None:
+    (tmp_path / "dangling").symlink_to(tmp_path / "nowhere")
+    for out in (tmp_path / "dangling", tmp_path / "dangling" / "d"):
+        result = runner.invoke(app, ["finetune", "data", str(teacher_run), "--out", str(out)])
+        assert result.exit_code == 2 and "symbolic link" in result.output and "File exists" not in result.output
+    assert not (tmp_path / "nowhere").exists()
