@@ -50,8 +50,13 @@ def lora_tensors(checkpoint: Path) -> tuple[dict[str, Any], dict[str, Any], dict
     if not (cfg_file.is_file() and weights.is_file() and meta_file.is_file()):
         raise FinetuneError(f"{checkpoint} is not a finetune checkpoint (adapter_config.json, "
                             f"adapter_model.safetensors, {META})")
-    config = json.loads(cfg_file.read_text("utf-8"))
-    meta = json.loads(meta_file.read_text("utf-8"))
+    config, meta = (read_json(f) for f in (cfg_file, meta_file))
+    for key, kind in (("architecture", dict), ("base", str), ("base_sha256", str), ("step", int)):
+        if not isinstance(meta.get(key), kind):
+            raise FinetuneError(f"{meta_file}: {key!r} is missing or not a {kind.__name__}; not a checkpoint "
+                                "finetune train wrote")
+    if not isinstance(config.get("lora_alpha"), (int, float)):
+        raise FinetuneError(f"{cfg_file}: 'lora_alpha' is missing or not a number")
     if config.get("use_rslora") or config.get("use_dora"):
         raise FinetuneError("rsLoRA/DoRA adapters cannot be exported to llama.cpp's LoRA format")
     arch = meta["architecture"]
@@ -69,6 +74,17 @@ def lora_tensors(checkpoint: Path) -> tuple[dict[str, Any], dict[str, Any], dict
             value = permute_rows(value, arch["n_head"], arch["n_head_kv"])
         out[f"{gguf_name(module, layer)}.lora_{ab.lower()}"] = np.ascontiguousarray(value)
     return out, config, meta
+
+
+def read_json(path: Path) -> dict[str, Any]:
+    """A checkpoint's JSON object file (FinetuneError naming it when it is not one)."""
+    try:
+        data = json.loads(path.read_text("utf-8"))
+    except (OSError, ValueError, RecursionError) as exc:
+        raise FinetuneError(f"{path}: not a readable JSON file ({exc})") from None
+    if not isinstance(data, dict):
+        raise FinetuneError(f"{path}: not a JSON object")
+    return data
 
 
 def unpermute_rows(w: Any, n_head: int, n_head_kv: int | None = None) -> Any:
@@ -192,14 +208,14 @@ def provenance(name: str, adapter: str | Path, checkpoint: str | Path) -> dict[s
     """
     from controlagent.file_checks import sha256_file
 
-    meta = json.loads((Path(checkpoint) / META).read_text("utf-8"))
+    meta = read_json(Path(checkpoint) / META)
     stats = (meta.get("dataset") or {}).get("stats") or {}
     return portable({"name": name, "file": Path(adapter).name, "sha256": sha256_file(Path(adapter)), "base": meta["base"],
             "base_sha256": meta["base_sha256"], "step": meta["step"], "final_losses": meta.get("losses", [])[-10:],
             "final_val_loss": meta.get("val_loss"), "val_losses": meta.get("val_losses", []),
-            "train_seconds": meta.get("train_seconds"), "segments": meta.get("segments"), "recipe": meta["recipe"],
+            "train_seconds": meta.get("train_seconds"), "segments": meta.get("segments"), "recipe": meta.get("recipe"),
             "teacher_seeds": stats.get("teacher_seeds", []), "protocols": stats.get("protocols", [DEFAULT.name]),
-            "init_adapter": meta.get("init_adapter"), "dataset": meta["dataset"]})
+            "init_adapter": meta.get("init_adapter"), "dataset": meta.get("dataset")})
 
 
 def write_provenance(name: str, adapter: str | Path, checkpoint: str | Path) -> dict[str, Any]:
@@ -215,7 +231,7 @@ def register(name: str, adapter: str | Path, checkpoint: str | Path, replace: bo
     """Register the adapter for its base model, with a provenance file beside it."""
     from controlagent.models import add_model
 
-    meta = json.loads((Path(checkpoint) / META).read_text("utf-8"))
+    meta = read_json(Path(checkpoint) / META)
     add_model(name, adapter, adapter_for=meta["base"], replace=replace)
     return write_provenance(name, adapter, checkpoint)
 

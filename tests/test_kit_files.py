@@ -155,3 +155,14 @@ def test_a_dangling_link_or_a_file_as_out_gets_a_sentence_not_file_exists(tmp_pa
         assert result.exit_code == 2 and result.output.count("\n") == 1, result.output
         assert re.search(why, result.output) and "File exists" not in result.output, result.output
     assert not (tmp_path / "nowhere").exists()
+
+
+@pytest.mark.parametrize("meta", ["{not json", "[]", '{"step": 2}'])
+def test_export_of_a_checkpoint_with_a_broken_record_is_one_line(tmp_path: Path, meta: str) -> None:
+    folder = checkpoint(tmp_path / "ck")
+    (folder / C.META).write_text(meta)
+    (folder / "adapter_config.json").write_text('{"lora_alpha": 4}')
+    result = runner.invoke(app, ["finetune", "export", str(folder), "--out", str(tmp_path / "a.gguf")])
+    assert result.exit_code == 2 and result.output.count("\n") == 1, result.output
+    assert "controlagent.json" in result.output and "internal error" not in result.output, result.output
+    assert not (tmp_path / "a.gguf").exists()
