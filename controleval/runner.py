@@ -35,6 +35,7 @@ import json
 import multiprocessing
 import os
 import platform
+import re
 import signal
 import sys
 import threading
@@ -59,6 +60,8 @@ MANIFEST = "manifest.json"
 TRACES = "traces"
 LOCK = ".lock"
 MANIFEST_VERSION = 1
+#: A trace being written by a solver: ``TYPE_ID_TRIAL.jsonl.PID.part``; a killed run's are removed on resume.
+PART = re.compile(r".+_-?\d+_\d+\.jsonl\.\d+\.part")
 #: Seed of the generated task set used when no shipped ControlEval data is installed.
 BUILTIN_SEED = 0
 #: Manifest entries a resumed run must share with the run that made the directory.
@@ -491,8 +494,9 @@ def run(
         if (run_dir / TRACES).exists() and not (run_dir / TRACES).is_dir():
             raise RunError(f"{run_dir / TRACES} is not a directory")
         (run_dir / TRACES).mkdir(exist_ok=True)
-        for stale in (run_dir / TRACES).glob("*.part"):
-            stale.unlink(missing_ok=True)
+        for stale in (run_dir / TRACES).glob("*.jsonl.*.part"):  # only the names a solver writes (methods.py)
+            if PART.fullmatch(stale.name) and stale.is_file() and not stale.is_symlink():
+                stale.unlink(missing_ok=True)
         results = ResultsFile(run_dir / RESULTS)
         try:
             done = results.recover()

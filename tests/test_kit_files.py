@@ -166,3 +166,15 @@ def test_export_of_a_checkpoint_with_a_broken_record_is_one_line(tmp_path: Path,
     assert result.exit_code == 2 and result.output.count("\n") == 1, result.output
     assert "controlagent.json" in result.output and "internal error" not in result.output, result.output
     assert not (tmp_path / "a.gguf").exists()
+
+
+def test_a_resumed_run_removes_only_the_partial_traces_a_solver_writes(tmp_path: Path) -> None:
+    command = ["eval", "run", "--method", "expert", "--types", "first_order_stable_fast", "--limit", "1",
+               "--out", str(tmp_path / "run"), "--quiet"]
+    assert runner.invoke(app, command).exit_code == 0
+    traces = tmp_path / "run" / "traces"
+    mine, killed = traces / "notes.part", traces / "first_order_stable_fast_1_0.jsonl.4242.part"
+    mine.write_text("a user's file")
+    killed.write_text('{"trace_version": 1, "kind": "task"}\n')
+    assert runner.invoke(app, command).exit_code == 0
+    assert mine.read_text() == "a user's file" and not killed.exists()
