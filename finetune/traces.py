@@ -105,7 +105,7 @@ def unconfirmed(record: dict[str, Any], plant: Plant | None) -> str | None:
     from controlagent.agents.loop import knob_values
     from controlagent.agents.specs import AGENTS
     from controlagent.llm.schema import parse_answer
-    from controlagent.loopshape import loop_shaping
+    from controlagent.loopshape import Controller, loop_shaping
 
     parsed, error = parse_answer(record.get("raw_answer") or "")
     if error is not None or not isinstance(parsed, dict):
@@ -114,9 +114,13 @@ def unconfirmed(record: dict[str, Any], plant: Plant | None) -> str | None:
     if not isinstance(measured, dict) or not isinstance(measured.get("num"), list) or \
             not isinstance(measured.get("den"), list):
         return "the trace holds no measured controller for it"
-    if not traced:  # an answer in coefficients
-        ok = _close(parsed.get("num") or [], measured["num"], COEFF_TOLERANCE) and \
-            _close(parsed.get("den") or [], measured["den"], COEFF_TOLERANCE)
+    if not traced:  # an answer in coefficients, read as the loop read it (leading zeros trimmed)
+        try:
+            stated = Controller.from_coeffs(parsed.get("num") or [], parsed.get("den") or []).to_dict()
+        except (ControlAgentError, ValueError, TypeError, ArithmeticError):
+            return "its coefficients give no controller"
+        ok = _close(stated["num"], measured["num"], COEFF_TOLERANCE) and \
+            _close(stated["den"], measured["den"], COEFF_TOLERANCE)
         return None if ok else "its coefficients are not the controller the trace measured"
     spec = AGENTS.get(record.get("agent")) if isinstance(record.get("agent"), int) else None
     knobs = knob_values(parsed, spec) if spec is not None else None

@@ -153,3 +153,16 @@ def test_data_into_a_dangling_link_is_refused_with_a_sentence(teacher_run: Path,
         result = runner.invoke(app, ["finetune", "data", str(teacher_run), "--out", str(out)])
         assert result.exit_code == 2 and "symbolic link" in result.output and "File exists" not in result.output
     assert not (tmp_path / "nowhere").exists()
+
+
+def test_a_coefficient_answer_is_confirmed_by_the_controller_the_loop_read_from_it() -> None:
+    from controlagent.finetune.traces import unconfirmed
+    from controlagent.loopshape import Controller
+
+    measured = Controller.from_coeffs([0.0, 2.0, 1.0], [1.0, 0.0]).to_dict()  # the loop trims the leading zero
+    record = {"kind": "iteration", "agent": 1, "parameter": [], "controller": measured,
+              "raw_answer": json.dumps({"design": "PI", "num": [0.0, 2.0, 1.0], "den": [1.0, 0.0]})}
+    assert unconfirmed(record, None) is None
+    edited = {**record, "raw_answer": json.dumps({"design": "PI", "num": [4.0, 1.0], "den": [1.0, 0.0]})}
+    assert unconfirmed(edited, None) == "its coefficients are not the controller the trace measured"
+    assert unconfirmed({**record, "raw_answer": "not json"}, None) == "its answer text is not a JSON object"
