@@ -79,6 +79,7 @@ def prepare_dir(path: str | os.PathLike[str], what: str = "output directory") ->
     out = Path(path)
     if str(path) == "":
         raise OutputError(f"an empty path is not an {what}")
+    check_folder(out, what)  # a dangling link is named, not met with "File exists"
     if out.exists() and not out.is_dir():
         raise OutputError(f"{what} {out} exists and is not a directory")
     try:

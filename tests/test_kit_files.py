@@ -178,3 +178,16 @@ def test_a_resumed_run_removes_only_the_partial_traces_a_solver_writes(tmp_path:
     killed.write_text('{"trace_version": 1, "kind": "task"}\n')
     assert runner.invoke(app, command).exit_code == 0
     assert mine.read_text() == "a user's file" and not killed.exists()
+
+
+@pytest.mark.parametrize("command", [["eval", "run", "--method", "expert", "--types", "first_order_stable_fast",
+                                      "--limit", "1", "--quiet", "--out"],
+                                     ["design", "1/(s+1)", "--pm", "45", "--ts", "0.1:10", "--backend", "expert",
+                                      "--out"]])
+def test_every_output_folder_names_a_dangling_link(tmp_path: Path, command: list[str]) -> None:
+    (tmp_path / "dangling").symlink_to(tmp_path / "nowhere")
+    for out in (tmp_path / "dangling", tmp_path / "dangling" / "sub"):
+        result = runner.invoke(app, [*command, str(out)])
+        assert result.exit_code == 2 and result.output.count("\n") == 1, result.output
+        assert "which does not exist" in result.output and "File exists" not in result.output, result.output
+    assert not (tmp_path / "nowhere").exists()
