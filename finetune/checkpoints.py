@@ -20,7 +20,7 @@ import tempfile
 from pathlib import Path
 from typing import Any
 
-from controlagent.errors import ControlAgentError
+from controlagent.finetune.errors import FinetuneError
 
 #: The metadata file of a checkpoint (and of the exported adapter's provenance).
 META = "controlagent.json"
@@ -34,7 +34,7 @@ MARKER = ".controlagent-checkpoint"
 TMP_SUFFIX, OLD_SUFFIX = ".controlagent-tmp", ".controlagent-old"
 
 
-class CheckpointError(ControlAgentError):
+class CheckpointError(FinetuneError):
     """A folder the kit would have to replace holds something it did not write."""
 
 

@@ -25,6 +25,7 @@ from controlagent.arithmetic import slips
 from controlagent.brackets import false_brackets
 from controlagent.errors import ControlAgentError
 from controlagent.finetune import dataset_out
+from controlagent.finetune.errors import FinetuneError
 from controlagent.finetune.moves import design_text, move_kind
 from controlagent.finetune.sources import per_source, teacher_protocols, teacher_seeds
 from controlagent.protocols import DEFAULT, get as get_protocol
@@ -38,10 +39,6 @@ if TYPE_CHECKING:
 
 #: The seed of the evaluation task set (``controleval.runner.BUILTIN_SEED``); never trained on.
 EVAL_SEED = 0
-
-
-class FinetuneError(ControlAgentError):
-    """Bad fine-tuning input: a seed, a trace folder, a recipe or a checkpoint."""
 
 
 def perturbed_tasks(tasks: Sequence[Task], share: float, seed: int) -> list[Task]:

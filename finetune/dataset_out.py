@@ -15,14 +15,14 @@ import tempfile
 from pathlib import Path
 from typing import Any
 
-from controlagent.errors import ControlAgentError
+from controlagent.finetune.errors import FinetuneError
 
 #: What a build writes at the top of its folder, and inside each split folder.
 TOP = frozenset({"dataset_dict.json", "stats.json", "train", "validation"})
 SPLIT = frozenset({"state.json", "dataset_info.json"})
 
 
-class DatasetOutError(ControlAgentError):
+class DatasetOutError(FinetuneError):
     """An ``--out`` that ``finetune data`` refuses to write."""
 
 

@@ -18,13 +18,13 @@ import tempfile
 from collections.abc import Iterator
 from pathlib import Path
 
-from controlagent.errors import ControlAgentError
+from controlagent.finetune.errors import FinetuneError
 
 #: Registry names ``models add`` accepts (letters, digits, ``.``, ``_``, ``-``).
 NAME = re.compile(r"^[A-Za-z0-9][A-Za-z0-9._-]*$")
 
 
-class ExportTargetError(ControlAgentError):
+class ExportTargetError(FinetuneError):
     """An ``--out`` that ``finetune export`` refuses to write."""
 
 

@@ -11,10 +11,11 @@ from __future__ import annotations
 import os
 import re
 from pathlib import Path
-from controlagent.errors import ControlAgentError
+
+from controlagent.finetune.errors import FinetuneError
 
 
-class InitAdapterError(ControlAgentError):
+class InitAdapterError(FinetuneError):
     """A recipe's ``init_adapter`` no run can start from."""
 
 

@@ -18,6 +18,7 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any, Sequence
 
 from controlagent.errors import ControlAgentError
+from controlagent.finetune.errors import FinetuneError
 
 if TYPE_CHECKING:
     from controlagent.plant import Plant
@@ -29,7 +30,7 @@ TRACE_VERSION = 1
 COEFF_TOLERANCE = 1e-6
 
 
-class TraceDefect(ControlAgentError):
+class TraceDefect(FinetuneError):
     """A trace file holding a record this kit does not write (the message names file and line)."""
 
 
