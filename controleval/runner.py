@@ -35,6 +35,7 @@ import json
 import multiprocessing
 import os
 import platform
+import re
 import signal
 import sys
 import threading
@@ -51,14 +52,14 @@ from controlagent.llm.runtime import physical_cores
 from controlagent.outputs import OutputError, open_fd, prepare_dir, write_text
 from controlagent.protocols import DEFAULT
 from controleval.batched import batch_size, solve_batched
+from controleval.membership import merged_ids
 from controleval.methods import Row, RunConfig, Solver
 from controleval.tasks import ALL_TYPES, ENGINEERING_TYPES, TASK_TYPES, Task, dumps_tasks, load_tasks
 
-RESULTS = "results.jsonl"
-MANIFEST = "manifest.json"
-TRACES = "traces"
-LOCK = ".lock"
+RESULTS, MANIFEST, TRACES, LOCK = "results.jsonl", "manifest.json", "traces", ".lock"
 MANIFEST_VERSION = 1
+#: A trace being written by a solver: ``TYPE_ID_TRIAL.jsonl.PID.part``; a killed run's are removed on resume.
+PART = re.compile(r".+_-?\d+_\d+\.jsonl\.\d+\.part")
 #: Seed of the generated task set used when no shipped ControlEval data is installed.
 BUILTIN_SEED = 0
 #: Manifest entries a resumed run must share with the run that made the directory.
@@ -279,6 +280,7 @@ def build_manifest(config: RunConfig, task_set: TaskSet, selected: Mapping[str, 
         "seed": config.seed,
         "tasks": {"source": task_set.source, "sha256": digest},
         "task_counts": {t: len(v) for t, v in selected.items()},
+        "task_ids": {t: [task.id for task in v] for t, v in selected.items()},
         "versions": _versions(),
         "created": _now(),
         "commands": [],
@@ -484,7 +486,10 @@ def run(
             old = read_manifest(run_dir)
             _check_identity(old, manifest, run_dir)
             manifest = {**old, "task_counts": {**old.get("task_counts", {}), **manifest["task_counts"]},
+                        "task_ids": merged_ids(old.get("task_ids"), manifest["task_ids"]),
                         "versions": manifest["versions"]}
+            if manifest["task_ids"] is None:  # a run begun before ids were recorded: which it asked is unknown
+                del manifest["task_ids"]
         elif (run_dir / RESULTS).exists():
             raise RunError(f"{run_dir} has results but no {MANIFEST}; refusing to guess what made them")
         manifest["commands"] = [*manifest.get("commands", []),
@@ -495,8 +500,9 @@ def run(
         if (run_dir / TRACES).exists() and not (run_dir / TRACES).is_dir():
             raise RunError(f"{run_dir / TRACES} is not a directory")
         (run_dir / TRACES).mkdir(exist_ok=True)
-        for stale in (run_dir / TRACES).glob("*.part"):
-            stale.unlink(missing_ok=True)
+        for stale in (run_dir / TRACES).glob("*.jsonl.*.part"):  # only the names a solver writes (methods.py)
+            if PART.fullmatch(stale.name) and stale.is_file() and not stale.is_symlink():
+                stale.unlink(missing_ok=True)
         results = ResultsFile(run_dir / RESULTS)
         try:
             done = results.recover()

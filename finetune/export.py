@@ -17,6 +17,7 @@ from typing import Any
 
 from controlagent.finetune.checkpoints import META
 from controlagent.finetune.data import FinetuneError
+from controlagent.finetune.export_target import provenance_path
 from controlagent.protocols import DEFAULT
 
 MODULES = {
@@ -49,8 +50,13 @@ def lora_tensors(checkpoint: Path) -> tuple[dict[str, Any], dict[str, Any], dict
     if not (cfg_file.is_file() and weights.is_file() and meta_file.is_file()):
         raise FinetuneError(f"{checkpoint} is not a finetune checkpoint (adapter_config.json, "
                             f"adapter_model.safetensors, {META})")
-    config = json.loads(cfg_file.read_text("utf-8"))
-    meta = json.loads(meta_file.read_text("utf-8"))
+    config, meta = (read_json(f) for f in (cfg_file, meta_file))
+    for key, kind in (("architecture", dict), ("base", str), ("base_sha256", str), ("step", int)):
+        if not isinstance(meta.get(key), kind):
+            raise FinetuneError(f"{meta_file}: {key!r} is missing or not a {kind.__name__}; not a checkpoint "
+                                "finetune train wrote")
+    if not isinstance(config.get("lora_alpha"), (int, float)):
+        raise FinetuneError(f"{cfg_file}: 'lora_alpha' is missing or not a number")
     if config.get("use_rslora") or config.get("use_dora"):
         raise FinetuneError("rsLoRA/DoRA adapters cannot be exported to llama.cpp's LoRA format")
     arch = meta["architecture"]
@@ -68,6 +74,17 @@ def lora_tensors(checkpoint: Path) -> tuple[dict[str, Any], dict[str, Any], dict
             value = permute_rows(value, arch["n_head"], arch["n_head_kv"])
         out[f"{gguf_name(module, layer)}.lora_{ab.lower()}"] = np.ascontiguousarray(value)
     return out, config, meta
+
+
+def read_json(path: Path) -> dict[str, Any]:
+    """A checkpoint's JSON object file (FinetuneError naming it when it is not one)."""
+    try:
+        data = json.loads(path.read_text("utf-8"))
+    except (OSError, ValueError, RecursionError) as exc:
+        raise FinetuneError(f"{path}: not a readable JSON file ({exc})") from None
+    if not isinstance(data, dict):
+        raise FinetuneError(f"{path}: not a JSON object")
+    return data
 
 
 def unpermute_rows(w: Any, n_head: int, n_head_kv: int | None = None) -> Any:
@@ -112,22 +129,41 @@ def adapter_state(adapter: str | Path, arch: dict[str, Any]) -> tuple[dict[str, 
     return state, alpha
 
 
-def export(checkpoint: str | Path, out: str | Path, dtype: str = "f16") -> Path:
-    """Write the GGUF adapter (tensors in ``f16``, the default, or ``f32``); returns its path."""
+def export(checkpoint: str | Path, out: str | Path, dtype: str = "f16", *, force: bool = False,
+           register_as: str | None = None) -> Path:
+    """Write the GGUF adapter (tensors in ``f16``, the default, or ``f32``); returns its path.
+
+    ``out`` is checked first (:func:`controlagent.finetune.export_target.check_target`): an
+    existing file is replaced only with ``force``, and never the checkpoint's own files, its
+    base model or another registered file. The file is written beside ``out`` and renamed
+    over it, so a failed export leaves what was there.
+    """
     import gguf
-    import numpy as np
+
+    from controlagent.finetune.export_target import check_target, replace_atomically
+    from controlagent.models import resolve_model
 
     if dtype not in ("f16", "f32"):
         raise FinetuneError(f"adapter dtype must be f16 or f32, got {dtype!r}")
-
-    from controlagent.models import resolve_model
-
     checkpoint, out = Path(checkpoint), Path(out)
     tensors, config, meta = lora_tensors(checkpoint)
-    arch_name = gguf.GGUFReader(str(resolve_model(meta["base"]).path)).get_field("general.architecture")
+    base = resolve_model(meta["base"])
+    check_target(checkpoint, out, force=force, register_as=register_as, base=base.path)
+    arch_name = gguf.GGUFReader(str(base.path)).get_field("general.architecture")
     arch = bytes(arch_name.parts[arch_name.data[0]]).decode() if arch_name else "llama"
     out.parent.mkdir(parents=True, exist_ok=True)
-    writer = gguf.GGUFWriter(str(out), arch=arch)
+    with replace_atomically(out) as tmp:
+        _write_gguf(tmp, arch, config, meta, tensors, dtype)
+    return out
+
+
+def _write_gguf(path: Path, arch: str, config: dict[str, Any], meta: dict[str, Any], tensors: dict[str, Any],
+                dtype: str) -> None:
+    """The GGUF adapter file itself (:func:`export` picks the path)."""
+    import gguf
+    import numpy as np
+
+    writer = gguf.GGUFWriter(str(path), arch=arch)
     writer.add_string("general.type", "adapter")
     writer.add_string("adapter.type", "lora")
     writer.add_float32("adapter.lora.alpha", float(config["lora_alpha"]))
@@ -139,7 +175,6 @@ def export(checkpoint: str | Path, out: str | Path, dtype: str = "f16") -> Path:
     writer.write_kv_data_to_file()
     writer.write_tensors_to_file()
     writer.close()
-    return out
 
 
 def portable(value: Any) -> Any:
@@ -173,24 +208,22 @@ def provenance(name: str, adapter: str | Path, checkpoint: str | Path) -> dict[s
     """
     from controlagent.file_checks import sha256_file
 
-    meta = json.loads((Path(checkpoint) / META).read_text("utf-8"))
+    meta = read_json(Path(checkpoint) / META)
     stats = (meta.get("dataset") or {}).get("stats") or {}
     return portable({"name": name, "file": Path(adapter).name, "sha256": sha256_file(Path(adapter)), "base": meta["base"],
             "base_sha256": meta["base_sha256"], "step": meta["step"], "final_losses": meta.get("losses", [])[-10:],
             "final_val_loss": meta.get("val_loss"), "val_losses": meta.get("val_losses", []),
-            "train_seconds": meta.get("train_seconds"), "segments": meta.get("segments"), "recipe": meta["recipe"],
+            "train_seconds": meta.get("train_seconds"), "segments": meta.get("segments"), "recipe": meta.get("recipe"),
             "teacher_seeds": stats.get("teacher_seeds", []), "protocols": stats.get("protocols", [DEFAULT.name]),
-            "init_adapter": meta.get("init_adapter"), "dataset": meta["dataset"]})
-
-
-def provenance_path(adapter: str | Path) -> Path:
-    """The provenance file kept beside an adapter: ``NAME.provenance.json``."""
-    return Path(adapter).with_suffix(".provenance.json")
+            "init_adapter": meta.get("init_adapter"), "dataset": meta.get("dataset")})
 
 
 def write_provenance(name: str, adapter: str | Path, checkpoint: str | Path) -> dict[str, Any]:
+    """Write ``NAME.provenance.json`` beside the adapter (atomically; a symlink there is replaced, not followed)."""
+    from controlagent.outputs import write_text
+
     record = provenance(name, adapter, checkpoint)
-    provenance_path(adapter).write_text(json.dumps(record, indent=2) + "\n", "utf-8")
+    write_text(provenance_path(adapter), json.dumps(record, indent=2) + "\n")
     return record
 
 
@@ -198,7 +231,7 @@ def register(name: str, adapter: str | Path, checkpoint: str | Path, replace: bo
     """Register the adapter for its base model, with a provenance file beside it."""
     from controlagent.models import add_model
 
-    meta = json.loads((Path(checkpoint) / META).read_text("utf-8"))
+    meta = read_json(Path(checkpoint) / META)
     add_model(name, adapter, adapter_for=meta["base"], replace=replace)
     return write_provenance(name, adapter, checkpoint)
 
