@@ -45,8 +45,9 @@ def _local_llm(method: str, backend: str | None) -> bool:
 @cli_command
 def run_command(
     out: Path = typer.Option(..., "--out", parser=out_dir_arg, help="Run directory (created, or resumed when it holds the same run)."),
-    tasks: str = typer.Option("builtin", "--tasks", help="'builtin' or a directory of <type>_data.json files."),
-    method: str = typer.Option("controlagent", "--method", help="controlagent, expert, stepwise, hand-rule, pidtune, "
+    tasks: str = typer.Option("builtin", "--tasks", help="'builtin', 'engineering', 'tuning' or a directory of "
+                       "<type>_data.json files."),
+    method: str = typer.Option("controlagent", "--method", help="controlagent, expert, stepwise, hand-rule, pidtune, simc, "
                                "zero-shot, zero-shot-cot, few-shot, few-shot-cot, no-iteration, no-instruction, "
                                "no-python, no-feedback."),
     protocol: opt.Protocol = None,

@@ -11,7 +11,8 @@
 * ``zero-shot``, ``zero-shot-cot``, ``few-shot``, ``few-shot-cot``: one LLM call that must
   return the coefficients of ``K(s)``, measured by Python (few-shot prompts show two
   solved tasks of the task's own type, CoT prompts ask for the reasoning first);
-* ``pidtune``: our frequency-domain PID tuner (:mod:`controleval.pidtune`).
+* ``pidtune``: our frequency-domain PID tuner (:mod:`controleval.pidtune`);
+* ``simc``: the SIMC PI/PID rules in the loop-shaping family (:mod:`controleval.simc`).
 
 A :class:`Solver` is built once per worker from a picklable :class:`RunConfig` and turns
 ``(Task, trial)`` into a :class:`Row`, writing the design trace on the way.
@@ -42,7 +43,7 @@ from controlagent.memory import Attempt
 from controlagent.protocols import ASSISTED, BY_NAME, DEFAULT, NO_LLM, PAPER, check_protocol
 from controlagent.requirements import assess
 from controlagent.trace import TraceWriter
-from controleval import pidtune
+from controleval import pidtune, simc
 from controleval.tasks import Task
 
 #: Trace records this module adds before the loop's own: ``"task"`` (what was asked).
@@ -94,6 +95,8 @@ METHODS: dict[str, Method] = {m.name: m for m in (
            cot=True, protocols=PAPER_ONLY),
     Method("pidtune", "pidtune", "frequency-domain PID tuner given the phase margin and a crossover", llm=False,
            protocols=()),  # no prompt: neither protocol applies
+    Method("simc", "simc", "SIMC PI/PID (half rule, tau_c = delay, detuned for the phase margin)", llm=False,
+           protocols=()),
 )}
 
 
@@ -331,11 +334,15 @@ class _PidTuner:
 
     backend, model, adapter = "none", "pidtune", None
 
+    def __init__(self, model: str = "pidtune"):
+        self.model = model
+
     def close(self) -> None:
         """Nothing to release."""
 
 
 PID_NAMES = ("Kp", "Ki", "Kd", "Tf", "wc", "C", "Ts")
+SIMC_NAMES = ("omega_L", "beta_b", "beta_l", "tau_c", "Kc", "tau_I", "tau_D")
 
 
 class Solver:
@@ -344,8 +351,8 @@ class Solver:
     def __init__(self, config: RunConfig):
         self.config = config
         self.method = config.check()
-        self.proposer: Any = _PidTuner()
-        if self.method.kind != "pidtune":
+        self.proposer: Any = _PidTuner(self.method.name)
+        if self.method.kind not in ("pidtune", "simc"):
             kind = proposer_kind(self.method.proposer or config.backend)
             threads = config.n_threads if "n_threads" in kind.options else None  # the runner's per-worker share
             self.proposer = protocol_proposer(kind.name, config.run_protocol, seed=config.seed, model=config.model,
@@ -378,6 +385,8 @@ class Solver:
                                     trace=tw, task=key)
             elif self.method.kind == "oneshot":
                 result = self._one_call(task, trial, tw, key)
+            elif self.method.kind == "simc":
+                result = self._simc(task, trial, tw, key)
             else:
                 result = self._pidtune(task, trial, tw, key)
             completed = True
@@ -427,6 +436,29 @@ class Solver:
             except (ControlAgentError, ValueError, ArithmeticError) as exc:
                 attempt = Attempt(params, design=tuned.note, error=str(exc))
         answer = Answer(tuned.note, None, None, 0, 0, time.perf_counter() - start)
+        result = _single(attempt, task.agent, answer, time.perf_counter() - start, names)
+        if tw is not None:
+            trace_iteration(tw, key, task.agent, self.proposer, 1, [], answer, attempt)
+            tw.write("final", task=key, **result.to_dict())
+        return result
+
+    def _simc(self, task: Task, trial: int, tw: TraceWriter | None, key: str) -> DesignResult:
+        """The SIMC design for the task's margin, measured and judged like any design."""
+        start = time.perf_counter()
+        req = task.requirements
+        names = SIMC_NAMES[:3] if AGENTS[task.agent].lead else SIMC_NAMES[:2]
+        try:
+            d = simc.design(task.plant, req.phase_margin_min)
+        except ControlAgentError as exc:
+            attempt = Attempt([], design=str(exc), error=str(exc))
+            note = str(exc)
+        else:
+            t = d.tuning
+            attempt = Attempt(list(d.knobs) + [t.tau_c, t.kc, t.tau_i, t.tau_d], d.performance,
+                              assess(d.performance, req), d.controller, d.note)
+            note = d.note
+            names = names + SIMC_NAMES[3:]
+        answer = Answer(note, None, None, 0, 0, time.perf_counter() - start)
         result = _single(attempt, task.agent, answer, time.perf_counter() - start, names)
         if tw is not None:
             trace_iteration(tw, key, task.agent, self.proposer, 1, [], answer, attempt)

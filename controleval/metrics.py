@@ -25,7 +25,7 @@ from typing import Any, Collection, Iterable, Sequence
 from controlagent.requirements import Requirements, normalised_errors
 from controlagent.trace import read_trace
 from controleval.methods import TASK_RECORD, Row
-from controleval.tasks import ALL_TYPES, ENGINEERING_TYPES, TASK_TYPES
+from controleval.tasks import ALL_TYPES, ENGINEERING_TYPES, TASK_TYPES, TUNING_TYPES
 
 OVERALL = "overall"
 
@@ -33,7 +33,9 @@ OVERALL = "overall"
 HEADINGS: dict[str, str] = dict(zip(TASK_TYPES, (
     "1st stb fast", "mod", "slow", "2nd stb fast", "mod", "slow", "1st ustb", "2nd ustb", "delay", "higher"))) | dict(
     zip(ENGINEERING_TYPES, ("integrator", "double int", "int + lags", "unstable", "RHP zero", "resonance",
-                            "delay + lag", "delay + 2 lags", "time scale")))
+                            "delay + lag", "delay + 2 lags", "time scale"))) | dict(
+    zip(TUNING_TYPES, ("lag chain", "lags + delay", "FOPDT", "SOPDT", "integrating", "inverse resp.", "four lags",
+                       "lag + mode", "cond. stable")))
 
 #: The paper's ASR (%) per type, in :data:`TASK_TYPES` order.
 PAPER_ASR: dict[str, tuple[float, ...]] = {

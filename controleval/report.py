@@ -96,7 +96,8 @@ def render(runs: Sequence[RunData], plots: dict[str, list[tuple[str, Path]]] | N
     cols = columns(runs)
     shown = reference_rows(runs) if cols == COLUMNS else []
     note = reference_note(runs, shown, list(metrics.PAPER_ASR)) if cols == COLUMNS else (
-        "These runs hold task types outside ControlEval's ten (the engineering suite's families), so the "
+        "These runs hold task types outside ControlEval's ten (the engineering suite's or the tuning "
+        "benchmark's families), so the "
         "paper's rows, which have no such columns, are left out.")
     if note:
         parts.append(note)

@@ -54,7 +54,8 @@ from controlagent.protocols import DEFAULT
 from controleval.batched import batch_size, solve_batched
 from controleval.membership import merged_ids
 from controleval.methods import Row, RunConfig, Solver
-from controleval.tasks import ALL_TYPES, ENGINEERING_TYPES, TASK_TYPES, Task, dumps_tasks, load_tasks
+from controleval.tasks import (ALL_TYPES, ENGINEERING_TYPES, TASK_TYPES, TUNING_TYPES, Task, dumps_tasks,
+                              load_tasks)
 
 RESULTS, MANIFEST, TRACES, LOCK = "results.jsonl", "manifest.json", "traces", ".lock"
 MANIFEST_VERSION = 1
@@ -84,12 +85,13 @@ class TaskSet:
 
 
 #: Task sets known by name (``--tasks NAME``), besides a directory path.
-BUILTIN_SETS: tuple[str, ...] = ("builtin", "engineering")
+BUILTIN_SETS: tuple[str, ...] = ("builtin", "engineering", "tuning")
 
 
 def load_task_set(source: str) -> TaskSet:
     """``builtin`` (the shipped ControlEval data, else the generated set), ``engineering``
-    (the engineering suite, :mod:`controleval.engineering`) or a directory.
+    (the engineering suite, :mod:`controleval.engineering`), ``tuning`` (the tuning
+    benchmark, :mod:`controleval.tuning`) or a directory.
 
     A directory uses the authors' layout: any of the ten ``<type>_data.json`` files (or
     the suite's family files).
@@ -98,6 +100,10 @@ def load_task_set(source: str) -> TaskSet:
         data = resources.files("controleval").joinpath("data", "engineering")
         with resources.as_file(data) as path:
             return TaskSet(load_tasks(path, ENGINEERING_TYPES), "builtin:engineering")
+    if source == "tuning":
+        data = resources.files("controleval").joinpath("data", "tuning")
+        with resources.as_file(data) as path:
+            return TaskSet(load_tasks(path, TUNING_TYPES), "builtin:tuning")
     if source != "builtin":
         path = Path(source).expanduser()
         return TaskSet(load_tasks(path, ALL_TYPES), str(path.resolve()))

@@ -50,8 +50,14 @@ ENGINEERING_TYPES: tuple[str, ...] = (
     "resonance", "delay_lag", "delay_two_lags", "time_scale",
 )
 
-#: Every task type a task set may hold: ControlEval's ten, then the suite's families.
-ALL_TYPES: tuple[str, ...] = TASK_TYPES + ENGINEERING_TYPES
+#: The tuning benchmark's families (:mod:`controleval.tuning`), task types of their own.
+TUNING_TYPES: tuple[str, ...] = (
+    "lag_chain", "lag_chain_delay", "fopdt", "sopdt", "integrating", "nmp_chain", "four_lags",
+    "lag_resonance", "conditionally_stable",
+)
+
+#: Every task type a task set may hold: ControlEval's ten, the suite's families, the benchmark's.
+ALL_TYPES: tuple[str, ...] = TASK_TYPES + ENGINEERING_TYPES + TUNING_TYPES
 
 #: Task types whose plants carry a delay (their files hold a ``tau`` key).
 DELAY_TYPES = frozenset({"first_order_w_delay"})

@@ -45,6 +45,9 @@ def teacher_command(
     engineering: int = typer.Option(0, "--engineering", min=0, max=500, help="Also this many random plants of each "
                                     "engineering family per seed (integrators, RHP zeros, resonances, delays, "
                                     "time scales from ms to hours)."),
+    tuning: int = typer.Option(0, "--tuning", min=0, max=500, help="Also this many plants of each tuning-benchmark "
+                               "family per seed (lag chains, FOPDT/SOPDT, integrating, inverse response, "
+                               "resonances; specs from SIMC)."),
 ) -> None:
     """Run a rule-based teacher on generated tasks and keep its design traces."""
     from controlagent.finetune.data import run_teacher
@@ -54,7 +57,7 @@ def teacher_command(
     seed_list = _seeds(seeds)
     _print_runs(lambda: run_teacher(seed_list, out, compact=compact, types=parse_types(types), limit=limit,
                                     workers=workers, perturb=perturb, progress=not quiet, protocol=protocol,
-                                    teacher=teacher, engineering=engineering))
+                                    teacher=teacher, engineering=engineering, tuning=tuning))
 
 
 def _print_runs(make: Callable[[], Iterable[Path]]) -> None:
@@ -86,6 +89,8 @@ def collect_command(
     limit: Optional[int] = typer.Option(None, "--limit", help="First N tasks of each type."),
     engineering: int = typer.Option(0, "--engineering", min=0, max=500, help="Also this many random plants of each "
                                     "engineering family per seed."),
+    tuning: int = typer.Option(0, "--tuning", min=0, max=500, help="Also this many plants of each tuning-benchmark "
+                               "family per seed."),
     compact: Optional[bool] = typer.Option(None, "--compact/--full", help="Prompt variant (default: compact for "
                                            "llama.cpp, full for openai)."),
     workers: int = typer.Option(1, "--workers"),
@@ -110,7 +115,8 @@ def collect_command(
                            seed=seed_list[0] if seed_list else 0)
         config.check()
         return run_agent(seed_list, out, config, types=parse_types(types), limit=limit, trials=trials,
-                         workers=workers, engineering=engineering, progress=not quiet, batch=batch)
+                         workers=workers, engineering=engineering, progress=not quiet, batch=batch,
+                         tuning=tuning)
 
     _print_runs(collect)
 

@@ -57,10 +57,11 @@ def perturbed_tasks(tasks: Sequence[Task], share: float, seed: int) -> list[Task
 
 
 def training_task_set(seed: int, n: int | None = None, types: Sequence[str] | None = None,
-                      limit: int | None = None, engineering: int = 0) -> dict[str, list[Task]]:
+                      limit: int | None = None, engineering: int = 0, tuning: int = 0) -> dict[str, list[Task]]:
     """The generated training tasks of one seed: ControlEval's nine types, random higher-order
     plants (never the curated 50) and, with ``engineering`` > 0, that many random plants of
-    each engineering family (:func:`controleval.engineering.training_tasks`)."""
+    each engineering family (:func:`controleval.engineering.training_tasks`); ``tuning`` > 0
+    adds that many of each tuning family (:func:`controleval.tuning.training_tasks`)."""
     from controleval.engineering import training_tasks as engineering_tasks
     from controleval.generate import TASKS_PER_TYPE, generate
     from controleval.higher_order import training_tasks
@@ -74,6 +75,12 @@ def training_task_set(seed: int, n: int | None = None, types: Sequence[str] | No
         wanted = tuple(f for f in DRAWS if types is None or f in types)
         if wanted:
             tasks.update(engineering_tasks(seed, min(engineering, limit or engineering), wanted))
+    if tuning:
+        from controleval.tuning import FAMILIES, training_tasks as tuning_tasks
+
+        chosen = tuple(f for f in FAMILIES if types is None or f in types)
+        if chosen:
+            tasks.update(tuning_tasks(seed, min(tuning, limit or tuning), chosen))
     return tasks
 
 
@@ -90,7 +97,8 @@ def check_training_seeds(seeds: Sequence[int]) -> None:
 
 def run_agent(seeds: Sequence[int], out: str | Path, config: Any, *, types: Sequence[str] | None = None,
               limit: int | None = None, trials: int = 1, workers: int = 1, engineering: int = 0,
-              progress: TextIO | None | bool = True, batch: int | None = None) -> list[Path]:
+              progress: TextIO | None | bool = True, batch: int | None = None,
+              tuning: int = 0) -> list[Path]:
     """Run any agent (a :class:`controleval.methods.RunConfig`) on the training tasks of each seed.
 
     The traces of an LLM agent (the local specialist sampling at T > 0, a larger GGUF, an
@@ -105,7 +113,7 @@ def run_agent(seeds: Sequence[int], out: str | Path, config: Any, *, types: Sequ
     stream = sys.stderr if progress is True else (progress or None)
     dirs = []
     for seed in dict.fromkeys(seeds):
-        tasks = training_task_set(seed, types=types, limit=limit, engineering=engineering)
+        tasks = training_task_set(seed, types=types, limit=limit, engineering=engineering, tuning=tuning)
         run_dir = Path(out) / f"seed-{seed}"
         command = ["controlagent", "finetune", "collect", "--seeds", str(seed), "--protocol", config.run_protocol]
         run(TaskSet(tasks, f"generated-seed-{seed}"), config, run_dir, types=types, limit=limit, trials=trials,
@@ -117,7 +125,7 @@ def run_agent(seeds: Sequence[int], out: str | Path, config: Any, *, types: Sequ
 def run_teacher(seeds: Sequence[int], out: str | Path, *, compact: bool = True, types: Sequence[str] | None = None,
                 limit: int | None = None, n: int | None = None, workers: int = 1, perturb: float = 0.4,
                 progress: TextIO | None | bool = True, protocol: str = DEFAULT.name,
-                teacher: str | None = None, engineering: int = 0) -> list[Path]:
+                teacher: str | None = None, engineering: int = 0, tuning: int = 0) -> list[Path]:
     """Run a rule teacher on ``generate(seed)`` tasks, one run directory per seed under `out`.
 
     The teacher is ``teacher`` (a rule method: ``expert``, ``stepwise``), by default the
@@ -135,7 +143,7 @@ def run_teacher(seeds: Sequence[int], out: str | Path, *, compact: bool = True, 
     ``teach: false`` and never a training target; the expert is run with ``perturb=1``
     on them), so the data also holds prompts with memory and feedback and the expert's
     recovery from them. ``engineering`` adds that many random plants of each engineering
-    family per seed (:func:`training_task_set`).
+    family per seed, ``tuning`` that many of each tuning family (:func:`training_task_set`).
     """
     from controleval.methods import RunConfig
     from controleval.runner import TaskSet, run, select_tasks
@@ -146,10 +154,12 @@ def run_teacher(seeds: Sequence[int], out: str | Path, *, compact: bool = True, 
     stream = sys.stderr if progress is True else (progress or None)
     dirs = []
     for seed in dict.fromkeys(seeds):
-        tasks = training_task_set(seed, n, types, limit, engineering)
+        tasks = training_task_set(seed, n, types, limit, engineering, tuning)
         command = ["controlagent", "finetune", "teacher", "--seeds", str(seed), "--perturb", str(perturb)]
         if engineering:
             command += ["--engineering", str(engineering)]
+        if tuning:
+            command += ["--tuning", str(tuning)]
         clean = TaskSet(tasks, f"generated-seed-{seed}")
         passes = [("", clean, types, limit, 0.0)]
         if perturb:
@@ -369,12 +379,13 @@ def shortest(trajectories: Iterable[Trajectory]) -> list[Trajectory]:
 
 def evaluation_keys() -> dict[str, str]:
     """Content keys of every builtin evaluation task (seed 0, the shipped files, the
-    engineering suite) and where each comes from, e.g. ``builtin:data first_order_unstable/3``."""
+    engineering suite, the tuning benchmark) and where each comes from, e.g.
+    ``builtin:data first_order_unstable/3``."""
     from controleval.generate import generate
     from controleval.runner import BUILTIN_SEED, load_task_set
     from controleval.tasks import task_key
 
-    sets = [load_task_set("builtin"), load_task_set("engineering")]
+    sets = [load_task_set("builtin"), load_task_set("engineering"), load_task_set("tuning")]
     out: dict[str, str] = {}
     for ts in sets:
         for tasks in ts.tasks.values():

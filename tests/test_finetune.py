@@ -331,7 +331,7 @@ def test_data_refuses_traces_of_evaluation_tasks_by_content(tmp_path: Path) -> N
     from controleval.tasks import save_tasks
 
     runner = CliRunner()
-    for source in ("builtin", "engineering"):
+    for source in ("builtin", "engineering", "tuning"):
         run = tmp_path / f"eval-{source}"
         res = runner.invoke(app, ["eval", "run", "--tasks", source, "--method", "stepwise", "--limit", "1",
                                   "--out", str(run), "--quiet"])
