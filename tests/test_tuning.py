@@ -122,3 +122,20 @@ def test_eval_run_tuning_with_simc_end_to_end(tmp_path: Path) -> None:
     assert sorted(r["type"] for r in rows) == sorted(FAMILIES)
     assert all(r["success"] and r["method"] == "simc" for r in rows)  # the specs are SIMC's own, met by construction
     assert "tau_c" in rows[0]["parameters"]
+
+
+def test_training_task_set_adds_the_tuning_families_on_request() -> None:
+    from controlagent.finetune.data import training_task_set
+
+    tasks = training_task_set(1000, n=1, types=["fopdt", "first_order_stable_fast"], limit=1, tuning=1)
+    assert len(tasks["fopdt"]) == 1 and "lag_chain" not in tasks
+    assert "fopdt" not in training_task_set(1000, n=1, types=["first_order_stable_fast"], limit=1)
+
+
+def test_simc_method_reports_no_design_outside_its_rules() -> None:
+    from controleval.methods import RunConfig, Solver
+    from controleval.runner import load_task_set
+
+    task = load_task_set("engineering").tasks["unstable"][0]
+    row = Solver(RunConfig("simc")).solve(task, 0)
+    assert not row.success and "unstable pole" in row.reason and row.iterations == 1
