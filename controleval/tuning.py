@@ -42,11 +42,24 @@ WINDOW = (0.1, 1.5)
 #: The seed of the shipped evaluation set.
 EVAL_SEED = 0
 
-Draw = Callable[[np.random.Generator], tuple[list[float], list[float], float, str]]
+#: A draw takes the generator and a quantile ``q`` in [0, 1) that places the family's main
+#: parameter (delay ratio, order, zero, mode, spread) within its range; the set spreads
+#: ``q`` over the range (one stratum per task), so every part of it is covered.
+Draw = Callable[[np.random.Generator, float], tuple[list[float], list[float], float, str]]
 
 
 def _logu(rng: np.random.Generator, lo: float, hi: float) -> float:
     return float(10 ** rng.uniform(math.log10(lo), math.log10(hi)))
+
+
+def _logq(q: float, lo: float, hi: float) -> float:
+    """The value a share ``q`` of the way from ``lo`` to ``hi`` on a log scale."""
+    return float(10 ** (math.log10(lo) + q * (math.log10(hi) - math.log10(lo))))
+
+
+def _intq(q: float, lo: int, hi: int) -> int:
+    """A whole number in [lo, hi], a share ``q`` of the way."""
+    return min(hi, lo + int(q * (hi - lo + 1)))
 
 
 def _poly(*factors: list[float]) -> list[float]:
@@ -60,49 +73,49 @@ def _chain(n: int) -> list[float]:
     return _poly(*[[1.0, 1.0]] * n)
 
 
-def _lag_chain(rng: np.random.Generator) -> tuple[list[float], list[float], float, str]:
-    n, k = int(rng.integers(2, 9)), _logu(rng, 0.5, 5)
+def _lag_chain(rng: np.random.Generator, q: float) -> tuple[list[float], list[float], float, str]:
+    n, k = _intq(q, 2, 8), _logu(rng, 0.5, 5)
     return [k], _chain(n), 0.0, f"lag chain (s+1)^-{n}"
 
 
-def _lag_chain_delay(rng: np.random.Generator) -> tuple[list[float], list[float], float, str]:
-    n, k, theta = int(rng.integers(2, 9)), _logu(rng, 0.5, 5), _logu(rng, 0.1, 5)
+def _lag_chain_delay(rng: np.random.Generator, q: float) -> tuple[list[float], list[float], float, str]:
+    n, k, theta = _intq(q, 2, 8), _logu(rng, 0.5, 5), _logu(rng, 0.1, 5)
     return [k], _chain(n), theta, f"lag chain (s+1)^-{n}, delay {theta:.3g} s"
 
 
-def _fopdt(rng: np.random.Generator) -> tuple[list[float], list[float], float, str]:
-    k, ratio = _logu(rng, 0.5, 5), _logu(rng, 0.01, 10)
+def _fopdt(rng: np.random.Generator, q: float) -> tuple[list[float], list[float], float, str]:
+    k, ratio = _logu(rng, 0.5, 5), _logq(q, 0.01, 10)
     return [k], [1.0, 1.0], ratio, f"FOPDT, delay/lag {ratio:.3g}"
 
 
-def _sopdt(rng: np.random.Generator) -> tuple[list[float], list[float], float, str]:
-    k, ratio, t2 = _logu(rng, 0.5, 5), _logu(rng, 0.01, 10), float(rng.uniform(0.1, 1.0))
+def _sopdt(rng: np.random.Generator, q: float) -> tuple[list[float], list[float], float, str]:
+    k, ratio, t2 = _logu(rng, 0.5, 5), _logq(q, 0.01, 10), float(rng.uniform(0.1, 1.0))
     return [k], _poly([1.0, 1.0], [t2, 1.0]), ratio, f"SOPDT, lags 1 and {t2:.3g} s, delay/lag {ratio:.3g}"
 
 
-def _integrating(rng: np.random.Generator) -> tuple[list[float], list[float], float, str]:
-    m, k, theta = int(rng.integers(1, 3)), _logu(rng, 0.2, 5), _logu(rng, 0.05, 2)
+def _integrating(rng: np.random.Generator, q: float) -> tuple[list[float], list[float], float, str]:
+    m, k, theta = int(rng.integers(1, 3)), _logu(rng, 0.2, 5), _logq(q, 0.05, 2)
     return [k], _poly([1.0, 0.0], *[[1.0, 1.0]] * m), theta, f"integrator, {m} lag(s) of 1 s, delay {theta:.3g} s"
 
 
-def _nmp_chain(rng: np.random.Generator) -> tuple[list[float], list[float], float, str]:
-    n, a = int(rng.integers(2, 7)), float(rng.uniform(0.1, 2.0))
+def _nmp_chain(rng: np.random.Generator, q: float) -> tuple[list[float], list[float], float, str]:
+    n, a = int(rng.integers(2, 7)), 0.1 + 1.9 * q
     return [-a, 1.0], _chain(n), 0.0, f"(1 - {a:.3g}s)/(s+1)^{n}"
 
 
-def _four_lags(rng: np.random.Generator) -> tuple[list[float], list[float], float, str]:
-    alpha, k = _logu(rng, 0.05, 0.7), _logu(rng, 0.5, 5)
+def _four_lags(rng: np.random.Generator, q: float) -> tuple[list[float], list[float], float, str]:
+    alpha, k = _logq(q, 0.05, 0.7), _logu(rng, 0.5, 5)
     return [k], _poly(*[[alpha ** i, 1.0] for i in range(4)]), 0.0, f"four lags 1, a, a^2, a^3 with a = {alpha:.3g}"
 
 
-def _lag_resonance(rng: np.random.Generator) -> tuple[list[float], list[float], float, str]:
-    wn, zeta, k = _logu(rng, 0.2, 20), float(rng.uniform(0.05, 0.3)), _logu(rng, 0.5, 5)
+def _lag_resonance(rng: np.random.Generator, q: float) -> tuple[list[float], list[float], float, str]:
+    wn, zeta, k = _logq(q, 0.2, 20), float(rng.uniform(0.05, 0.3)), _logu(rng, 0.5, 5)
     pair = [1.0 / wn ** 2, 2 * zeta / wn, 1.0]
     return [k], _poly([1.0, 1.0], pair), 0.0, f"lag of 1 s and a mode at {wn:.3g}x its corner, zeta {zeta:.2g}"
 
 
-def _conditionally_stable(rng: np.random.Generator) -> tuple[list[float], list[float], float, str]:
-    k, tau, theta = _logu(rng, 0.2, 5), _logu(rng, 0.05, 1), _logu(rng, 0.01, 0.5)
+def _conditionally_stable(rng: np.random.Generator, q: float) -> tuple[list[float], list[float], float, str]:
+    k, tau, theta = _logu(rng, 0.2, 5), _logq(q, 0.05, 1), _logu(rng, 0.01, 0.5)
     return ([k], _poly([1.0, 0.0, 0.0], [tau, 1.0]), theta,
             f"double integrator, lag {tau:.3g} s, delay {theta:.3g} s (PID loop conditionally stable)")
 
@@ -117,18 +130,20 @@ def _margins(rng: np.random.Generator) -> tuple[float, float]:
     return float(f"{rng.uniform(5, 10):.6g}"), float(f"{rng.uniform(5, 20):.6g}")
 
 
-def draw_task(family: str, index: int, rng: np.random.Generator, tries: int = 50) -> Task:
+def draw_task(family: str, index: int, rng: np.random.Generator, stratum: tuple[int, int] = (0, 1),
+              tries: int = 50) -> Task:
     """One task of a family: a random plant, SIMC's design as witness, the window around it.
 
-    A draw SIMC cannot design (or whose time scale leaves the input limits) is redrawn, up
-    to ``tries`` times.
+    ``stratum`` ``(i, n)`` draws the family's main parameter from the i-th of n equal
+    shares of its range. A draw SIMC cannot design (or whose time scale leaves the input
+    limits) is redrawn in the same share, up to ``tries`` times.
     """
     from controleval.simc import design
     from controleval.tasks import Task
 
     last = ""
     for _ in range(tries):
-        num, den, delay, what = DRAWS[family](rng)
+        num, den, delay, what = DRAWS[family](rng, (stratum[0] + float(rng.random())) / stratum[1])
         scale = _logu(rng, 0.1, 10)
         gm, os_ = _margins(rng)
         try:
@@ -146,7 +161,8 @@ def draw_task(family: str, index: int, rng: np.random.Generator, tries: int = 50
 
 def generate(seed: int, n: int = PER_FAMILY, families: tuple[str, ...] | None = None,
              progress: Any = None) -> dict[str, list[Task]]:
-    """``n`` tasks per family, the same for the same seed (one stream per family)."""
+    """``n`` tasks per family, the same for the same seed (one stream per family), the
+    i-th drawn from the i-th of ``n`` shares of the family's main range."""
     chosen = families or FAMILIES
     unknown = [f for f in chosen if f not in DRAWS]
     if unknown:
@@ -156,7 +172,7 @@ def generate(seed: int, n: int = PER_FAMILY, families: tuple[str, ...] | None = 
         rng = np.random.default_rng([seed, FAMILIES.index(family), 27])
         out[family] = []
         for i in range(n):
-            task = draw_task(family, i, rng)
+            task = draw_task(family, i, rng, (i, n))
             if progress is not None:
                 print(f"{family} {i}: {task.plant}: {task.requirements.describe()}", file=progress, flush=True)
             out[family].append(task)

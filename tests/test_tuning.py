@@ -80,6 +80,10 @@ def test_shipped_set_covers_every_family_and_each_witness_meets_its_task() -> No
     assert all(sum(abs(p) < 1e-9 for p in t.plant.poles) == 2 for t in suite["conditionally_stable"])
     assert all(any(abs(p.imag) > 0 for p in t.plant.poles) for t in suite["lag_resonance"])
     assert all(t.plant.order == 4 for t in suite["four_lags"])
+    for family in ("fopdt", "sopdt"):  # the delay-to-lag ratio reaches both ends of [0.01, 10]
+        ratios = [t.plant.delay * min(abs(p) for p in t.plant.poles) for t in suite[family]]
+        assert min(ratios) < 0.03 and max(ratios) > 3, (family, ratios)
+    assert {t.plant.order for t in suite["lag_chain"]} >= {2, 8}
 
 
 def test_generator_is_seeded_and_training_seeds_never_pose_a_shipped_task() -> None:
