@@ -120,8 +120,8 @@ def reduce(plant: Plant, pid: bool) -> Model:
     if kept:
         taus[-1] += lags[kept] / 2
     theta += lags[kept] / 2 + sum(lags[kept + 1:])
-    tau1 = taus[0] if n == 0 and kept else 0.0
-    tau2 = taus[-1] if kept == 2 - n and kept and (n == 1 or kept == 2) else 0.0
+    tau1 = taus[0] if n == 0 else 0.0
+    tau2 = taus[-1] if pid and n < 2 else 0.0  # the second lag of a PID model (the first after an integrator)
     return Model(gain, n, tau1, tau2, theta)
 
 
