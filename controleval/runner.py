@@ -54,8 +54,7 @@ from controlagent.protocols import DEFAULT
 from controleval.batched import batch_size, solve_batched
 from controleval.membership import merged_ids
 from controleval.methods import Row, RunConfig, Solver
-from controleval.tasks import (ALL_TYPES, ENGINEERING_TYPES, TASK_TYPES, TUNING_TYPES, Task, dumps_tasks,
-                              load_tasks)
+from controleval.tasks import ALL_TYPES, ENGINEERING_TYPES, TASK_TYPES, TUNING_TYPES, Task, dumps_tasks, load_tasks
 
 RESULTS, MANIFEST, TRACES, LOCK = "results.jsonl", "manifest.json", "traces", ".lock"
 MANIFEST_VERSION = 1
@@ -96,14 +95,10 @@ def load_task_set(source: str) -> TaskSet:
     A directory uses the authors' layout: any of the ten ``<type>_data.json`` files (or
     the suite's family files).
     """
-    if source == "engineering":
-        data = resources.files("controleval").joinpath("data", "engineering")
-        with resources.as_file(data) as path:
-            return TaskSet(load_tasks(path, ENGINEERING_TYPES), "builtin:engineering")
-    if source == "tuning":
-        data = resources.files("controleval").joinpath("data", "tuning")
-        with resources.as_file(data) as path:
-            return TaskSet(load_tasks(path, TUNING_TYPES), "builtin:tuning")
+    named = {"engineering": ENGINEERING_TYPES, "tuning": TUNING_TYPES}
+    if source in named:  # the suite's and the benchmark's shipped files, controleval/data/<name>/
+        with resources.as_file(resources.files("controleval").joinpath("data", source)) as path:
+            return TaskSet(load_tasks(path, named[source]), f"builtin:{source}")
     if source != "builtin":
         path = Path(source).expanduser()
         return TaskSet(load_tasks(path, ALL_TYPES), str(path.resolve()))
