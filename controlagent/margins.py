@@ -11,6 +11,7 @@ the phase is ``arg L - w tau`` exactly (:class:`LoopPhase`), and its crossings o
 from __future__ import annotations
 
 import cmath
+import functools
 import math
 from dataclasses import dataclass
 from typing import Any
@@ -89,6 +90,16 @@ class Loop:
         object.__setattr__(self, "_n", [float(c) for c in self.num])
         object.__setattr__(self, "_d", [float(c) for c in self.den])
 
+    @functools.cached_property
+    def zeros(self) -> np.ndarray:
+        """The roots of ``num`` (found once: every search of the margins reads them)."""
+        return _roots(self.num).astype(complex)
+
+    @functools.cached_property
+    def poles(self) -> np.ndarray:
+        """The roots of ``den``."""
+        return _roots(self.den).astype(complex)
+
     def resp(self, w: float) -> complex:
         jw = 1j * w
         v = _horner(self._n, jw) / _horner(self._d, jw)  # type: ignore[attr-defined]
@@ -126,7 +137,7 @@ def _freq_scale(loop: Loop, extra: list[float]) -> tuple[float, float, float]:
     The range reaches three decades beyond every pole, zero and asymptote crossing, so no
     crossover lies outside it.
     """
-    roots = np.concatenate([_roots(loop.num), _roots(loop.den)])
+    roots = np.concatenate([loop.zeros, loop.poles])
     mags = [float(m) for m in np.abs(roots) if m > 0] + [w for w in extra if w > 0]
     if loop.delay:
         mags.append(1.0 / loop.delay)
@@ -142,7 +153,7 @@ def frequency_grid(loop: Loop, lo: float, hi: float) -> np.ndarray:
     resonance can cause is stepped over."""
     pieces = [np.geomspace(lo, hi, int(40 * math.log10(hi / lo)) + 2)]
     side = np.concatenate([[0.0], np.geomspace(1e-3, 40.0, 60)])
-    for r in np.concatenate([_roots(loop.num), _roots(loop.den)]):
+    for r in np.concatenate([loop.zeros, loop.poles]):
         wd, sigma = abs(r.imag), abs(r.real)
         if wd > 0 and sigma < 0.5 * abs(r):
             width = max(sigma, 1e-9 * wd)
@@ -198,8 +209,7 @@ class LoopPhase:
     """
 
     def __init__(self, loop: Loop):
-        zeros = np.roots(loop.num) if len(loop.num) > 1 else np.array([], dtype=complex)
-        poles = np.roots(loop.den) if len(loop.den) > 1 else np.array([], dtype=complex)
+        zeros, poles = loop.zeros, loop.poles
         self.roots = np.concatenate([zeros, poles]).astype(complex)
         self.signs = np.concatenate([np.ones(zeros.size), -np.ones(poles.size)])
         self.lhp = self.roots.real <= 0

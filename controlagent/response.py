@@ -5,8 +5,9 @@ Every caller (the evaluator, the plots, the notebook API) takes its step respons
 
 * A **delay-free loop** (:mod:`controlagent.statespace`) is sampled with the matrix
   exponential of ``[[A, b], [0, 0]]``: the reference step is constant, so each sample is
-  the exact response, and between samples the exact value comes from one more matrix
-  exponential (the band exit and the peak are solved on it by Brent's method).
+  the exact response, with its exact slope; between samples the cubic through both
+  values and slopes (exact to ``(h |p|)^4 / 384``, below 1e-8 of a live mode) locates the
+  band exit, the peak and the level crossings.
 * A **delayed loop** is integrated by the method of steps (:mod:`controlagent.method_of_steps`).
 * **The step follows the loop**: ``h |p| <= STEP_RADIANS`` for every closed-loop mode
   ``p`` still alive, so steps double as the fast modes die.
@@ -68,9 +69,7 @@ def _rational(loop: FeedbackLoop, model: ModeScales, band: float, t_end: float |
     z = np.zeros(n + 1)
     z[n] = 1.0
     t, level, cache = 0.0, 0, {}
-    starts: list[float] = []
-    states: list[np.ndarray] = []
-    ts, ys = [], []
+    ts, ys, dys = [], [], []
     peak = -math.inf
     sgn = 1.0 if final >= 0 else -1.0
     settled, reason = False, ""
@@ -82,14 +81,13 @@ def _rational(loop: FeedbackLoop, model: ModeScales, band: float, t_end: float |
         while h0 * 2.0 ** (level + 1) <= want and level < 200:
             level += 1
         if level not in cache:
-            cache[level] = _chunk_maps(expm(big * (h0 * 2.0**level)), out)
+            cache[level] = _chunk_maps(expm(big * (h0 * 2.0**level)), np.vstack([out, out @ big]))
         rows, jump = cache[level]
         h = h0 * 2.0**level
-        starts.append(t)
-        states.append(z)
-        y = rows @ z
+        y, dy = rows @ z
         ts.append(t + h * np.arange(_CHUNK))
         ys.append(y)
+        dys.append(dy)
         peak = max(peak, float(np.max(sgn * y)))
         z = jump @ z
         t += _CHUNK * h
@@ -110,26 +108,18 @@ def _rational(loop: FeedbackLoop, model: ModeScales, band: float, t_end: float |
             reason = (f"the response had not settled after {statespace.MAX_STEPS} steps ({t:.4g} s); "
                       "its settling time could not be measured")
             break
-    starts.append(t)
-    states.append(z)
     ts.append(np.array([t]))
     ys.append(np.array([out @ z]))
-    start_arr = np.asarray(starts)
-
-    def at(x: float, deriv: bool = False) -> float:
-        i = max(0, int(np.searchsorted(start_arr, x, side="right")) - 1)
-        zz = expm(big * (x - start_arr[i])) @ states[i]
-        return float(out @ (big @ zz if deriv else zz))
-
-    return StepResponse(np.concatenate(ts), np.concatenate(ys), final, settled, reason,
-                        exact=at, slope=lambda x: at(x, deriv=True))
+    dys.append(np.array([out @ big @ z]))
+    return StepResponse(np.concatenate(ts), np.concatenate(ys), final, settled, reason, dy=np.concatenate(dys))
 
 
 def _chunk_maps(phi: np.ndarray, out: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Rows ``out @ phi^j`` for ``j < _CHUNK`` (so one product gives a block of samples) and ``phi^_CHUNK``."""
-    rows, power = out[None, :], phi
-    while rows.shape[0] < _CHUNK:
-        rows = np.vstack([rows, rows @ power])
+    """For output rows ``out`` (y and dy/dt), ``out @ phi^j`` for ``j < _CHUNK`` stacked as
+    ``(2, _CHUNK, n + 1)`` (so one product gives a block of samples), and ``phi^_CHUNK``."""
+    rows, power = out[:, None, :], phi
+    while rows.shape[1] < _CHUNK:
+        rows = np.concatenate([rows, rows @ power], axis=1)
         power = power @ power
     return rows, power
 
@@ -225,8 +215,9 @@ def figures(resp: StepResponse, band: float = SETTLING_BAND) -> Figures:
     """Settling time (last exit from the band), overshoot (%) and 10-90% rise time.
 
     Between samples the band exit, the peak and the level crossings are solved on the
-    exact response where the run has it, else interpolated (linearly; the peak by a
-    parabola). Figures of a run that did not settle are unknown.
+    cubic through the samples' exact values and slopes where the run has slopes, else
+    interpolated (linearly; the peak by a parabola). Figures of a run that did not settle
+    are unknown.
     """
     final, t, y = resp.final, resp.t, resp.y
     if final == 0 or not math.isfinite(final):
@@ -258,16 +249,30 @@ def figures(resp: StepResponse, band: float = SETTLING_BAND) -> Figures:
     return Figures(float(ts), float(overshoot), None if rise is None else float(rise))
 
 
+def _hermite(resp: StepResponse, k: int) -> tuple[float, float, np.ndarray] | None:
+    """``(t0, h, [a0, a1, a2, a3])``: the cubic in ``s = (t - t0)/h`` through samples ``k``
+    and ``k + 1`` with their exact slopes (None without slopes or across a jump)."""
+    t0, t1 = float(resp.t[k]), float(resp.t[k + 1])
+    if resp.dy is None or t1 <= t0:
+        return None
+    h = t1 - t0
+    y0, y1, m0, m1 = resp.y[k], resp.y[k + 1], resp.dy[k] * h, resp.dy[k + 1] * h
+    return t0, h, np.array([y0, m0, 3 * (y1 - y0) - 2 * m0 - m1, 2 * (y0 - y1) + m0 + m1])
+
+
 def _crossing(resp: StepResponse, k: int, f: Callable[[float], float], f0: float, f1: float) -> float:
-    """Where ``f(y)`` changes sign between samples ``k`` and ``k + 1``."""
+    """Where ``f(y)`` changes sign between samples ``k`` and ``k + 1`` (on the cubic through
+    them where the run has slopes, which is exact to the eighth power of ``h |p|``)."""
     t0, t1 = float(resp.t[k]), float(resp.t[k + 1])
     if t1 <= t0:
         return t0
-    if resp.exact is not None and f0 * f1 < 0:
+    cubic = _hermite(resp, k)
+    if cubic is not None and f0 * f1 < 0:
         from scipy.optimize import brentq
 
-        exact = resp.exact
-        return float(brentq(lambda x: f(exact(x)), t0, t1, xtol=1e-12 * max(t1, 1e-300), rtol=1e-12))
+        _, h, c = cubic
+        s = brentq(lambda x: f(c[0] + x * (c[1] + x * (c[2] + x * c[3]))), 0.0, 1.0, xtol=1e-14, rtol=1e-13)
+        return t0 + s * h
     return t0 + f0 * (t1 - t0) / (f0 - f1) if f0 != f1 else t1
 
 
@@ -278,14 +283,16 @@ def _peak(resp: StepResponse, ys: np.ndarray, sgn: float) -> float:
     peak = float(ys[i])
     if not 0 < i < ys.size - 1 or not t[i - 1] < t[i] < t[i + 1]:
         return peak
-    if resp.slope is not None and resp.exact is not None:
-        from scipy.optimize import brentq
-
-        slope, exact = resp.slope, resp.exact
-        a, b = float(t[i - 1]), float(t[i + 1])
-        if sgn * slope(a) > 0 > sgn * slope(b):
-            tp = brentq(lambda x: slope(x), a, b, xtol=1e-13 * b, rtol=1e-12)
-            return max(peak, sgn * exact(tp))
+    if resp.dy is not None:
+        for k in (i - 1, i):
+            cubic = _hermite(resp, k)
+            if cubic is None:
+                continue
+            c = cubic[2]
+            for s in np.roots([3 * c[3], 2 * c[2], c[1]]) if np.any([c[3], c[2]]) else []:
+                if abs(s.imag) < 1e-12 and 0 < s.real < 1:
+                    x = s.real
+                    peak = max(peak, sgn * float(c[0] + x * (c[1] + x * (c[2] + x * c[3]))))
         return peak
     return max(peak, _vertex(t[i - 1:i + 2], ys[i - 1:i + 2]))
 

@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import math
 import warnings
-from collections.abc import Callable, Sequence
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -58,8 +58,8 @@ class StepResponse:
 
     ``t`` is non-decreasing; a jump of ``y`` appears as two samples at one time.
     ``settled`` says the run reached a time after which the response stays in the band
-    (``reason`` says why not otherwise); ``exact`` and ``slope`` give ``y`` and ``dy/dt`` at
-    any time of a rational loop's run (None for a delayed loop, whose samples are all).
+    (``reason`` says why not otherwise); ``dy`` holds the exact slope at each sample of a
+    delay-free run (None for a delayed one).
     """
 
     t: np.ndarray
@@ -67,8 +67,7 @@ class StepResponse:
     final: float
     settled: bool
     reason: str = ""
-    exact: Callable[[float], float] | None = None
-    slope: Callable[[float], float] | None = None
+    dy: np.ndarray | None = None
 
 
 # --------------------------------------------------------------------------- the loop
