@@ -5,9 +5,9 @@ Every caller (the evaluator, the plots, the notebook API) takes its step respons
 
 * A **delay-free loop** (:mod:`controlagent.statespace`) is sampled with the matrix
   exponential of ``[[A, b], [0, 0]]``: the reference step is constant, so each sample is
-  the exact response, with its exact slope; between samples the cubic through both
-  values and slopes (exact to ``(h |p|)^4 / 384``, below 1e-8 of a live mode) locates the
-  band exit, the peak and the level crossings.
+  the exact response, with its exact first and second derivatives; between samples the
+  quintic through both (exact to about ``(h |p|)^6 / 46080``, 3e-13 of a live mode)
+  locates the band exit, the peak and the level crossings.
 * A **delayed loop** is integrated by the method of steps (:mod:`controlagent.method_of_steps`).
 * **The step follows the loop**: ``h |p| <= STEP_RADIANS`` for every closed-loop mode
   ``p`` still alive, so steps double as the fast modes die.
@@ -69,7 +69,7 @@ def _rational(loop: FeedbackLoop, model: ModeScales, band: float, t_end: float |
     z = np.zeros(n + 1)
     z[n] = 1.0
     t, level, cache = 0.0, 0, {}
-    ts, ys, dys = [], [], []
+    ts, ys, dys, d2ys = [], [], [], []
     peak = -math.inf
     sgn = 1.0 if final >= 0 else -1.0
     settled, reason = False, ""
@@ -81,13 +81,14 @@ def _rational(loop: FeedbackLoop, model: ModeScales, band: float, t_end: float |
         while h0 * 2.0 ** (level + 1) <= want and level < 200:
             level += 1
         if level not in cache:
-            cache[level] = _chunk_maps(expm(big * (h0 * 2.0**level)), np.vstack([out, out @ big]))
+            cache[level] = _chunk_maps(expm(big * (h0 * 2.0**level)), np.vstack([out, out @ big, out @ big @ big]))
         rows, jump = cache[level]
         h = h0 * 2.0**level
-        y, dy = rows @ z
+        y, dy, d2y = rows @ z
         ts.append(t + h * np.arange(_CHUNK))
         ys.append(y)
         dys.append(dy)
+        d2ys.append(d2y)
         peak = max(peak, float(np.max(sgn * y)))
         z = jump @ z
         t += _CHUNK * h
@@ -111,12 +112,14 @@ def _rational(loop: FeedbackLoop, model: ModeScales, band: float, t_end: float |
     ts.append(np.array([t]))
     ys.append(np.array([out @ z]))
     dys.append(np.array([out @ big @ z]))
-    return StepResponse(np.concatenate(ts), np.concatenate(ys), final, settled, reason, dy=np.concatenate(dys))
+    d2ys.append(np.array([out @ big @ big @ z]))
+    return StepResponse(np.concatenate(ts), np.concatenate(ys), final, settled, reason,
+                        dy=np.concatenate(dys), d2y=np.concatenate(d2ys))
 
 
 def _chunk_maps(phi: np.ndarray, out: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """For output rows ``out`` (y and dy/dt), ``out @ phi^j`` for ``j < _CHUNK`` stacked as
-    ``(2, _CHUNK, n + 1)`` (so one product gives a block of samples), and ``phi^_CHUNK``."""
+    """For output rows ``out`` (y and its first two derivatives), ``out @ phi^j`` for ``j < _CHUNK`` stacked as
+    ``(3, _CHUNK, n + 1)`` (so one product gives a block of samples), and ``phi^_CHUNK``."""
     rows, power = out[:, None, :], phi
     while rows.shape[1] < _CHUNK:
         rows = np.concatenate([rows, rows @ power], axis=1)
@@ -215,7 +218,7 @@ def figures(resp: StepResponse, band: float = SETTLING_BAND) -> Figures:
     """Settling time (last exit from the band), overshoot (%) and 10-90% rise time.
 
     Between samples the band exit, the peak and the level crossings are solved on the
-    cubic through the samples' exact values and slopes where the run has slopes, else
+    quintic through the samples' exact values and derivatives where the run has them, else
     interpolated (linearly; the peak by a parabola). Figures of a run that did not settle
     are unknown.
     """
@@ -250,28 +253,40 @@ def figures(resp: StepResponse, band: float = SETTLING_BAND) -> Figures:
 
 
 def _hermite(resp: StepResponse, k: int) -> tuple[float, float, np.ndarray] | None:
-    """``(t0, h, [a0, a1, a2, a3])``: the cubic in ``s = (t - t0)/h`` through samples ``k``
-    and ``k + 1`` with their exact slopes (None without slopes or across a jump)."""
+    """``(t0, h, [a0 .. a5])``: the quintic in ``s = (t - t0)/h`` through samples ``k`` and
+    ``k + 1`` with their exact first and second derivatives, exact to about
+    ``(h |p|)^6 / 46080`` of a live mode (None without derivatives or across a jump)."""
     t0, t1 = float(resp.t[k]), float(resp.t[k + 1])
-    if resp.dy is None or t1 <= t0:
+    if resp.dy is None or resp.d2y is None or t1 <= t0:
         return None
     h = t1 - t0
-    y0, y1, m0, m1 = resp.y[k], resp.y[k + 1], resp.dy[k] * h, resp.dy[k + 1] * h
-    return t0, h, np.array([y0, m0, 3 * (y1 - y0) - 2 * m0 - m1, 2 * (y0 - y1) + m0 + m1])
+    y0, y1 = resp.y[k], resp.y[k + 1]
+    m0, m1 = resp.dy[k] * h, resp.dy[k + 1] * h
+    c0, c1 = resp.d2y[k] * h * h, resp.d2y[k + 1] * h * h
+    r0, r1, r2 = y1 - y0 - m0 - c0 / 2, m1 - m0 - c0, c1 - c0
+    return t0, h, np.array([y0, m0, c0 / 2, 10 * r0 - 4 * r1 + r2 / 2, -15 * r0 + 7 * r1 - r2,
+                            6 * r0 - 3 * r1 + r2 / 2])
+
+
+def _value(c: np.ndarray, x: float) -> float:
+    acc = 0.0
+    for coeff in c[::-1]:
+        acc = acc * x + coeff
+    return float(acc)
 
 
 def _crossing(resp: StepResponse, k: int, f: Callable[[float], float], f0: float, f1: float) -> float:
-    """Where ``f(y)`` changes sign between samples ``k`` and ``k + 1`` (on the cubic through
-    them where the run has slopes, which is exact to the eighth power of ``h |p|``)."""
+    """Where ``f(y)`` changes sign between samples ``k`` and ``k + 1`` (on the polynomial through
+    them where the run has derivatives, :func:`_hermite`)."""
     t0, t1 = float(resp.t[k]), float(resp.t[k + 1])
     if t1 <= t0:
         return t0
-    cubic = _hermite(resp, k)
-    if cubic is not None and f0 * f1 < 0:
+    quintic = _hermite(resp, k)
+    if quintic is not None and f0 * f1 < 0:
         from scipy.optimize import brentq
 
-        _, h, c = cubic
-        s = brentq(lambda x: f(c[0] + x * (c[1] + x * (c[2] + x * c[3]))), 0.0, 1.0, xtol=1e-14, rtol=1e-13)
+        _, h, c = quintic
+        s = brentq(lambda x: f(_value(c, x)), 0.0, 1.0, xtol=1e-15, rtol=1e-15)
         return t0 + s * h
     return t0 + f0 * (t1 - t0) / (f0 - f1) if f0 != f1 else t1
 
@@ -285,14 +300,14 @@ def _peak(resp: StepResponse, ys: np.ndarray, sgn: float) -> float:
         return peak
     if resp.dy is not None:
         for k in (i - 1, i):
-            cubic = _hermite(resp, k)
-            if cubic is None:
+            quintic = _hermite(resp, k)
+            if quintic is None:
                 continue
-            c = cubic[2]
-            for s in np.roots([3 * c[3], 2 * c[2], c[1]]) if np.any([c[3], c[2]]) else []:
-                if abs(s.imag) < 1e-12 and 0 < s.real < 1:
-                    x = s.real
-                    peak = max(peak, sgn * float(c[0] + x * (c[1] + x * (c[2] + x * c[3]))))
+            c = quintic[2]
+            slope = np.polyder(c[::-1])
+            for s in np.roots(slope) if np.any(slope[:-1]) else []:
+                if abs(s.imag) < 1e-9 and 0 < s.real < 1:
+                    peak = max(peak, sgn * _value(c, float(s.real)))
         return peak
     return max(peak, _vertex(t[i - 1:i + 2], ys[i - 1:i + 2]))
 

@@ -58,8 +58,8 @@ class StepResponse:
 
     ``t`` is non-decreasing; a jump of ``y`` appears as two samples at one time.
     ``settled`` says the run reached a time after which the response stays in the band
-    (``reason`` says why not otherwise); ``dy`` holds the exact slope at each sample of a
-    delay-free run (None for a delayed one).
+    (``reason`` says why not otherwise); ``dy`` and ``d2y`` hold the exact first and second
+    derivatives at each sample of a delay-free run (None for a delayed one).
     """
 
     t: np.ndarray
@@ -68,6 +68,7 @@ class StepResponse:
     settled: bool
     reason: str = ""
     dy: np.ndarray | None = None
+    d2y: np.ndarray | None = None
 
 
 # --------------------------------------------------------------------------- the loop

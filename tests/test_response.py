@@ -22,6 +22,7 @@ from controlagent import statespace
 from controlagent.analysis import evaluate
 from controlagent.loopshape import Controller
 from controlagent.memory import Attempt, crossover_moves
+from controlagent.errors import PlantError
 from controlagent.plant import Plant, parse_plant
 from controlagent.requirements import Requirements, assess
 from reference import expm_step, grid_figures, grid_phase_margin, rk4_step
@@ -52,10 +53,15 @@ def simc_pi(lags: list[float], delay: float) -> Controller:
 
 
 def lag_chain(lags: list[float], delay: float) -> Plant:
+    """The unit-gain lags with delay; a draw outside the input limits is skipped."""
     den = np.array([1.0])
     for t in lags:
         den = np.convolve(den, [t, 1.0])
-    return Plant.from_coeffs([1.0 / den[0]], list(den / den[0]), delay)
+    try:
+        return Plant.from_coeffs([1.0 / den[0]], list(den / den[0]), delay)
+    except PlantError:
+        assume(False)
+        raise
 
 
 def reference_delayed(plant: Plant, k: Controller, t_end: float) -> tuple[np.ndarray, np.ndarray]:
