@@ -316,13 +316,9 @@ def training_tasks(seed: int, n: int = 20, families: tuple[str, ...] | None = No
 
 def load_suite() -> dict[str, list[Task]]:
     """The shipped suite (``controleval/data/engineering/``)."""
-    from importlib import resources
+    from controleval.tasks import load_shipped
 
-    from controleval.tasks import load_tasks
-
-    data = resources.files("controleval").joinpath("data", "engineering")
-    with resources.as_file(data) as path:
-        return load_tasks(path, FAMILIES)
+    return load_shipped("engineering", FAMILIES)
 
 
 def main(argv: list[str] | None = None) -> None:

@@ -239,6 +239,15 @@ def load_task_file(path: str | os.PathLike[str], task_type: str | None = None) -
     return tasks
 
 
+def load_shipped(folder: str, types: Sequence[str]) -> dict[str, list[Task]]:
+    """A task set that ships in ``controleval/data/FOLDER/`` (the engineering suite, the tuning set)."""
+    from importlib import resources
+
+    data = resources.files("controleval").joinpath("data", folder)
+    with resources.as_file(data) as path:
+        return load_tasks(path, types)
+
+
 def load_tasks(directory: str | os.PathLike[str], types: Sequence[str] = TASK_TYPES) -> dict[str, list[Task]]:
     """Load every present ``<type>_data.json`` of a ControlEval directory.
 
