@@ -141,10 +141,11 @@ def _check(name: str, perf, t: np.ndarray, y: np.ndarray, pm_ref: float) -> list
 def _pm_reference(plant: Plant, k: Controller) -> float:
     num, den = np.convolve(plant.num, k.num), np.convolve(plant.den, k.den)
     roots = [abs(r) for p in (num, den) if len(p) > 1 for r in np.roots(p) if abs(r) > 0]
-    lo, hi = min(roots + [1.0]) * 1e-4, max(roots + [1.0]) * 1e4
+    # down to 1e-8 of the slowest root: a slow integral action crosses over far below the plant
+    lo, hi = min(roots + [1.0]) * 1e-8, max(roots + [1.0]) * 1e4
     if plant.delay:
         hi = max(hi, 1e2 / plant.delay)
-    return grid_phase_margin(num, den, plant.delay, lo, hi, points=150_000)
+    return grid_phase_margin(num, den, plant.delay, lo, hi, points=300_000)
 
 
 def run_chunk(args: tuple[int, int, int]) -> dict:
