@@ -358,7 +358,10 @@ def _run_design(plant: Plant, req: Requirements, proposer: Proposer, spec: Agent
     start = time.perf_counter()
     ptok = ctok = resamples = 0
     steps = protocols.get(options.protocol).checks_steps
-    progress = stall.Stall(options.patience, options.refused)
+    # A rule (the expert, stepwise) keeps its whole budget: its long searches are deliberate
+    # (the expert's second split on curated higher-order tasks lands at iterations 9 and 27),
+    # and its designs cost nothing next to a model's.
+    progress = stall.Stall(options.patience if getattr(proposer, "samples", True) else 0, options.refused)
     stopped = None
     for k in range(1, budget + 1):
         table = current_table(spec, plant, req, memory, options)
