@@ -266,32 +266,28 @@ def _evaluate(plant: Plant, controller: Controller, pade_order: int, stability_m
         notes.append(f"closed loop unstable: a pole of the {model} model has real part {worst:.4g}")
         return Performance(False, **_margin_fields(m), settling_time=None, overshoot=None, rise_time=None,
                            steadystate_error=None, closed_loop_poles=cl_poles, time_model=model, notes=tuple(notes))
-    l0 = _dc_loop_gain(loop)
+    l0 = response.dc_gain(loop.num, loop.den)
     sse = 0.0 if math.isinf(l0) else abs(1.0 / (1.0 + l0))
     times: dict[str, float | None] = {"settling_time": None, "overshoot": None, "rise_time": None}
-    fig = response.figures(_response(plant, controller))
-    if fig.settling_time is not None:
+    unmeasured = None
+    if l0 == 0:
+        notes.append("the closed loop has zero DC gain: the output does not follow a step")
+    else:
+        fig = response.figures(_response(plant, controller))
         times = {"settling_time": fig.settling_time, "overshoot": fig.overshoot, "rise_time": fig.rise_time}
-    unmeasured = fig.unknown if fig.unknown and "zero DC gain" not in fig.unknown else None
-    if fig.unknown:
-        notes.append(fig.unknown)
+        if fig.unknown:
+            notes.append(fig.unknown)
+            unmeasured = fig.unknown
     return Performance(True, **_margin_fields(m), **times, steadystate_error=float(sse),
                        closed_loop_poles=cl_poles, time_model="exact", notes=tuple(notes), unmeasured=unmeasured)
 
 
-def step_response(plant: Plant, controller: Controller, pade_order: int = 5,
-                  t_end: float | None = None) -> StepResponse | None:
-    """The closed loop's unit step response (:func:`controlagent.response.step_response`).
-
-    Without ``t_end`` the run goes on until the response is shown settled, and None comes
-    back for an unstable loop; with it, the run covers ``[0, t_end]`` (also unstable).
-    ``pade_order`` only decides, for the delay-free check of stability, nothing else.
-    """
-    num, char, _ = closed_loop(plant, controller, pade_order)
+def step_response(plant: Plant, controller: Controller, t_end: float) -> StepResponse | None:
+    """The closed loop's unit step response over ``[0, t_end]``, also of an unstable loop
+    (:func:`controlagent.response.step_response`); None for an ill-posed loop."""
+    num, char, _ = closed_loop(plant, controller)
     char = trim(char)
     if char.size < 2 or char.size < trim(num).size:
-        return None
-    if t_end is None and not evaluate(plant, controller, pade_order).stable:
         return None
     return _response(plant, controller, t_end)
 
@@ -308,13 +304,3 @@ def final_value(plant: Plant, controller: Controller) -> float:
 def _margin_fields(m: dict[str, Any]) -> dict[str, Any]:
     return {k: m[k] for k in ("phase_margin", "gain_margin", "gain_crossover", "phase_crossover",
                               "gain_margin_lower", "gain_crossovers", "phase_margins", "phase_crossovers")}
-
-
-def _dc_loop_gain(loop: Loop) -> float:
-    """L(0) (real), or inf when L has a pole at the origin."""
-    d0, n0 = loop.den[-1], loop.num[-1]
-    if d0 == 0:
-        k = len(loop.den) - 1 - np.flatnonzero(loop.den)[-1]
-        kn = len(loop.num) - 1 - np.flatnonzero(loop.num)[-1]
-        return _INF if k > kn else (0.0 if kn > k else float(loop.num[len(loop.num) - 1 - kn] / loop.den[len(loop.den) - 1 - k]))
-    return float(n0 / d0)

@@ -153,7 +153,7 @@ def step_data(plant: Plant, controller: Controller, perf: Performance, req: Requ
             t_end = 5.0 / grow if grow > 1e-9 else 20 * math.pi / freq
             t = np.linspace(0, min(max(t_end, 1e-6), 1e6), 2000)
     t = np.asarray(t, float)
-    resp = step_response(plant, controller, pade_order, t_end=max(float(t[-1]), 1e-12))
+    resp = step_response(plant, controller, t_end=max(float(t[-1]), 1e-12))
     if resp is None:
         raise ValueError("the loop is ill-posed: it has no step response")
     keep = np.isfinite(resp.y)

@@ -194,6 +194,22 @@ def step_response(plant_num: Sequence[float], plant_den: Sequence[float], ctrl_n
     return _rational(loop, model, band, t_end, final)
 
 
+def dc_gain(num: Sequence[float], den: Sequence[float]) -> float:
+    """``L(0)`` of ``num/den``: inf with more integrators than differentiators, 0 with fewer.
+
+    >>> dc_gain([2, 4], [1, 2]), dc_gain([1], [1, 0]), dc_gain([1, 0], [1, 1])
+    (2.0, inf, 0.0)
+    """
+    num, den = np.asarray(num, float), np.asarray(den, float)
+    zn = num.size - 1 - int(np.flatnonzero(num)[-1]) if np.any(num) else math.inf
+    zd = den.size - 1 - int(np.flatnonzero(den)[-1])
+    if zd > zn:
+        return math.inf
+    if zn > zd:
+        return 0.0
+    return float(num[num.size - 1 - int(zn)] / den[den.size - 1 - zd])
+
+
 def final_value(plant_num: Sequence[float], plant_den: Sequence[float], ctrl_num: Sequence[float],
                 ctrl_den: Sequence[float]) -> float:
     """The closed loop's final value for a unit step: ``L(0)/(1 + L(0))``, 1 when ``L`` has more
@@ -203,14 +219,9 @@ def final_value(plant_num: Sequence[float], plant_den: Sequence[float], ctrl_num
     (0.6666666666666666, 1.0)
     """
     pn, pd, kn, kd = (trim(np.atleast_1d(np.asarray(p, float))) for p in (plant_num, plant_den, ctrl_num, ctrl_den))
-    num, den = np.convolve(pn, kn), np.convolve(pd, kd)
-    zn = num.size - 1 - int(np.flatnonzero(num)[-1]) if np.any(num) else math.inf
-    zd = den.size - 1 - int(np.flatnonzero(den)[-1])
-    if zd > zn:
+    l0 = dc_gain(np.convolve(pn, kn), np.convolve(pd, kd))
+    if math.isinf(l0):
         return 1.0
-    if zn > zd:
-        return 0.0
-    l0 = float(num[num.size - 1 - int(zn)] / den[den.size - 1 - zd])
     return l0 / (1.0 + l0) if l0 != -1.0 else math.inf
 
 
