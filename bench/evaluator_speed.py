@@ -1,7 +1,7 @@
 """Our evaluator vs the straightforward python-control pipeline on the same designs.
 
 For a few hundred random designs (ControlEval-like plants of all six classes, knobs
-around sensible values) it times :func:`controlagent.analysis.evaluate` and the
+around sensible values) it times :func:`controlagent.control.evaluator.measure` and the
 pipeline ``margin + feedback + poles + step_info`` (delays through a Padé-5 model, since
 python-control has no exact delay), prints the per-design medians and their ratio, and
 lists every success-verdict disagreement with its cause. Each disagreement is settled by
@@ -30,11 +30,11 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
 
 from reference import grid_figures, rk4_step  # noqa: E402
 
-from controlagent.analysis import evaluate, pade  # noqa: E402
+from controlagent.control.evaluator import measure, pade  # noqa: E402
 from controlagent.agents.specs import LEAD_AGENTS  # noqa: E402
-from controlagent.loopshape import loop_shaping  # noqa: E402
-from controlagent.plant import Plant  # noqa: E402
-from controlagent.requirements import Requirements, assess  # noqa: E402
+from controlagent.control.loopshape import loop_shaping  # noqa: E402
+from controlagent.control.plant import Plant  # noqa: E402
+from controlagent.control.requirements import Requirements, assess  # noqa: E402
 
 
 def random_design(rng: np.random.Generator) -> tuple[Plant, float, float, float | None, Requirements]:
@@ -118,7 +118,7 @@ def main() -> None:
     for plant, wl, bb, bl, req in designs:
         k = loop_shaping(plant, wl, bb, bl)
         t0 = time.perf_counter()
-        perf = evaluate(plant, k)
+        perf = measure(plant, k)
         ok_ours = assess(perf, req).success
         ours_t.append(time.perf_counter() - t0)
         t0 = time.perf_counter()

@@ -31,10 +31,10 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
 
 from reference import expm_step, grid_figures, grid_phase_margin, rk4_batch  # noqa: E402
 
-from controlagent.analysis import evaluate  # noqa: E402
+from controlagent.control.evaluator import measure  # noqa: E402
 from controlagent.errors import ControlAgentError  # noqa: E402
-from controlagent.loopshape import Controller  # noqa: E402
-from controlagent.plant import Plant  # noqa: E402
+from controlagent.control.loopshape import Controller  # noqa: E402
+from controlagent.control.plant import Plant  # noqa: E402
 
 FAMILIES = ("lag chain", "spread lags", "fopdt/sopdt", "integrating", "nonminimum phase", "resonance",
             "clustered poles", "double integrator")
@@ -167,7 +167,7 @@ def run_chunk(args: tuple[int, int, int]) -> dict:
             continue
         t0 = time.perf_counter()
         try:
-            perf = evaluate(plant, k)
+            perf = measure(plant, k)
         except ControlAgentError as exc:
             rows.append(f"#{i} {family}: evaluator refused: {exc}")
             continue

@@ -29,9 +29,9 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from controlagent.agents.loop import LoopOptions, run_design  # noqa: E402
 from controlagent.agents.proposers import RuleProposer  # noqa: E402
-from controlagent.memory import Attempt  # noqa: E402
-from controlagent.plant import Plant  # noqa: E402
-from controlagent.requirements import Requirements  # noqa: E402
+from controlagent.agents.memory import Attempt  # noqa: E402
+from controlagent.control.plant import Plant  # noqa: E402
+from controlagent.control.requirements import Requirements  # noqa: E402
 from controleval.generate import generate  # noqa: E402
 from controleval.tasks import Task, load_task_file, save_tasks  # noqa: E402
 

@@ -21,11 +21,11 @@ process (BLAS threads, warnings, environment, matplotlib backend).
 
 from controlagent.api import Evaluation, design, evaluate
 from controlagent.errors import ControlAgentError, ControllerError, PlantError, RequirementsError
-from controlagent.loopshape import Controller, as_controller, loop_shaping
+from controlagent.control.loopshape import Controller, as_controller, loop_shaping
 from controlagent.outcome import Design
-from controlagent.plant import Plant, as_plant, parse_plant
+from controlagent.control.plant import Plant, as_plant, parse_plant
 from controlagent.protocols import NAMES as PROTOCOLS
-from controlagent.requirements import Requirements, requirements
+from controlagent.control.requirements import Requirements, requirements
 from controlagent.session import Agent, close
 
 __version__ = "0.1.0"

@@ -2,7 +2,7 @@
 
 Plants and controllers may be given as text (``"19.95/(s+0.3897)"``), as
 ``(num, den)`` or ``(num, den, delay)``, as SISO python-control or :mod:`scipy.signal`
-systems, or as :class:`~controlagent.plant.Plant` / :class:`~controlagent.loopshape.Controller`.
+systems, or as :class:`~controlagent.control.plant.Plant` / :class:`~controlagent.control.loopshape.Controller`.
 Results convert back with ``.to_control()`` and ``.to_scipy()``. The CLI commands
 ``controlagent design`` and ``controlagent evaluate`` are thin layers over these two
 functions.
@@ -13,20 +13,19 @@ from __future__ import annotations
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, ClassVar
 
-from controlagent.analysis import Performance
-from controlagent.arguments import design_arguments
-from controlagent.errors import ControlAgentError
-from controlagent.loopshape import Controller, as_controller
+from controlagent.control.evaluator import Performance
+from controlagent.control.loopshape import Controller, as_controller
 from controlagent.outcome import Design
-from controlagent.plant import Plant, as_plant
-from controlagent.protocols import check_protocol
-from controlagent.requirements import Assessment, Requirements, Verdict, assess, requirements, requirements_from
+from controlagent.outputs.display import Shown
+from controlagent.request import BackendChoice, DesignRequest
+from controlagent.control.plant import Plant, as_plant
+from controlagent.control.requirements import Assessment, Requirements, Verdict, assess, requirements_from
 
 
-@dataclass(frozen=True)
-class Evaluation:
+@dataclass(frozen=True, repr=False)
+class Evaluation(Shown):
     """What the evaluator measured for one loop, and the verdicts when requirements were given.
 
     Attributes
@@ -39,6 +38,7 @@ class Evaluation:
         One per requirement (empty without requirements).
     """
 
+    shown_as: ClassVar[str] = "evaluation"
     success: bool | None
     plant: Plant
     controller: Controller
@@ -46,39 +46,24 @@ class Evaluation:
     requirements: Requirements | None = None
     verdicts: dict[str, Verdict] = field(default_factory=dict, repr=False)
 
-    def __repr__(self) -> str:
-        from controlagent.display import evaluation_repr
-
-        return evaluation_repr(self)
-
-    def _repr_html_(self) -> str:
-        from controlagent.display import evaluation_html
-
-        return evaluation_html(self)
-
-    def _repr_markdown_(self) -> str:
-        from controlagent.display import evaluation_markdown
-
-        return evaluation_markdown(self)
-
     def plot(self, which: str | None = None, *, pade_order: int = 5) -> Any:
         """The Bode and step pictures (matplotlib Figures); ``which="bode"`` or ``"step"`` for one.
 
         Returns a ``DesignFigures(bode, step)`` named tuple, or the one Figure asked for.
         """
-        from controlagent.plots import figures_for
+        from controlagent.outputs.plots import figures_for
 
         return figures_for(self, which, pade_order)
 
     def step_response(self, t: Any = None, *, pade_order: int = 5) -> tuple[Any, Any]:
         """Closed-loop unit step response as arrays ``(t, y)`` (diverging when the loop is unstable)."""
-        from controlagent.plots import step_data
+        from controlagent.outputs.plots import step_data
 
         return step_data(self.plant, self.controller, self.metrics, self.requirements, pade_order, t)
 
     def save_plots(self, folder: str | Path) -> dict[str, str]:
         """Write ``bode.png`` and ``step.png`` into ``folder`` (``controlagent evaluate --plot``); their paths by name."""
-        from controlagent.plots import design_plots
+        from controlagent.outputs.plots import design_plots
 
         return {name: str(p) for name, p in design_plots(self.plant, self.controller, self.metrics, Path(folder),
                                                          self.requirements).items()}
@@ -105,9 +90,9 @@ def evaluate(plant: Any, controller: Any, requirements: Requirements | Mapping[s
     Parameters
     ----------
     plant : str, tuple, Plant, control.TransferFunction or scipy.signal.lti
-        The plant (see :func:`controlagent.plant.as_plant`).
+        The plant (see :func:`controlagent.control.plant.as_plant`).
     controller : str, tuple, Controller, control.TransferFunction or scipy.signal.lti
-        The controller ``K(s)``, e.g. from :func:`controlagent.loopshape.loop_shaping`.
+        The controller ``K(s)``, e.g. from :func:`controlagent.control.loopshape.loop_shaping`.
     requirements : Requirements or mapping, optional
         When given, every requirement gets a verdict. A mapping may use the short names
         (``{"pm": 60, "ts": (1, 3)}``) or the :class:`Requirements` field names.
@@ -135,7 +120,7 @@ def evaluate(plant: Any, controller: Any, requirements: Requirements | Mapping[s
     g = as_plant(plant, delay=delay)
     k = as_controller(controller)
     req = requirements_from(requirements, pm=pm, ts=ts, sse=sse, gm=gm, overshoot=overshoot)
-    from controlagent.analysis import evaluate as measure
+    from controlagent.control.evaluator import measure
 
     perf = measure(g, k, pade_order=pade_order)
     if req is None:
@@ -178,7 +163,7 @@ def design(
     Parameters
     ----------
     plant : str, tuple, Plant, control.TransferFunction or scipy.signal.lti
-        The plant (see :func:`controlagent.plant.as_plant`); ``delay`` adds an input delay.
+        The plant (see :func:`controlagent.control.plant.as_plant`); ``delay`` adds an input delay.
     pm : float
         Minimum phase margin (deg).
     ts : (float, float) or str
@@ -241,38 +226,35 @@ def design(
     >>> type(d.controller.to_control()).__name__
     'TransferFunction'
     """
-    from controlagent.llm.base import check_sampling
-    from controlagent.outputs import prepare_dir, remove_if_empty
+    from controlagent.request import backend_choice, design_request
+
+    request = design_request(plant, pm=pm, ts=ts, sse=sse, gm=gm, overshoot=overshoot, delay=delay, max_iter=max_iter,
+                             seed=seed, temperature=temperature, compact=compact, route=route, trust_router=trust_router)
+    choice = backend_choice(backend, protocol=protocol, model=model, adapter=adapter, base_url=base_url,
+                            api_key_env=api_key_env, n_threads=n_threads)
+    return run(request, choice, out=out, progress=progress)
+
+
+def run(request: DesignRequest, choice: BackendChoice | None = None, *, out: str | Path | None = None,
+        progress: Callable[[str], Any] | None = None) -> Design:
+    """Design for a checked :class:`~controlagent.request.DesignRequest` with the chosen backend.
+
+    :func:`design` and ``controlagent design`` end here once their arguments are checked;
+    the backend loads (or is reused from the cache) only after the output folder is ready.
+    """
     from controlagent.agents.proposers import proposer_kind
+    from controlagent.outputs.files import prepare_dir, remove_if_empty
     from controlagent.session import cached_agent, default_protocol
 
-    args = design_arguments(dict(pm=pm, ts=ts, sse=sse, gm=gm, overshoot=overshoot, protocol=protocol, backend=backend,
-                                 model=model, adapter=adapter, max_iter=max_iter, delay=delay, base_url=base_url,
-                                 api_key_env=api_key_env, seed=seed, temperature=temperature, compact=compact,
-                                 trust_router=trust_router))
-    pm, ts, sse, gm, overshoot, backend, model, adapter = (args[k] for k in (
-        "pm", "ts", "sse", "gm", "overshoot", "backend", "model", "adapter"))
-    max_iter, delay, base_url, api_key_env, seed, temperature = (args[k] for k in (
-        "max_iter", "delay", "base_url", "api_key_env", "seed", "temperature"))
-    protocol = default_protocol(proposer_kind(backend)) if protocol is None else protocol
-    as_plant(plant, delay=delay)  # everything the caller typed is checked before a model loads
-    requirements(pm, ts, sse, gm, overshoot)
-    check_protocol(protocol)
-    if max_iter is not None and (isinstance(max_iter, bool) or not isinstance(max_iter, int) or max_iter < 1):
-        raise ControlAgentError(f"max_iter must be a positive integer, got {max_iter!r}")
-    check_sampling(temperature=temperature, seed=seed)
+    choice = BackendChoice() if choice is None else choice
+    protocol = default_protocol(proposer_kind(choice.backend)) if choice.protocol is None else choice.protocol
     created = out is not None and not (Path(out).exists() or Path(out).is_symlink())
     if out is not None:
         prepare_dir(out, "--out directory")
     try:
-        agent = cached_agent(backend, protocol, progress, model=model, adapter=adapter, base_url=base_url,
-                             api_key_env=api_key_env, n_threads=n_threads)
+        agent = cached_agent(choice.backend, protocol, progress, **choice.loader_options())
     except BaseException:
         if created:
             remove_if_empty(out)  # a model that never loaded leaves no empty folder behind
         raise
-    return agent.design(plant, pm=pm, ts=ts, sse=sse, gm=gm, overshoot=overshoot, max_iter=max_iter, out=out,
-                        progress=progress, delay=delay, seed=seed, temperature=temperature, compact=compact,
-                        route=route, trust_router=trust_router)
-
-
+    return agent.run(request, out=out, progress=progress)

@@ -35,6 +35,15 @@ def _is_bool(value: Any) -> bool:
     return isinstance(value, bool) or type(value).__name__ == "bool_"
 
 
+def finite_number(value: Any) -> bool:
+    """True for a finite int or float as JSON gives them (a bool is not a number here).
+
+    >>> finite_number(2), finite_number(0.5), finite_number(True), finite_number(float("nan")), finite_number("1")
+    (True, True, False, False, False)
+    """
+    return isinstance(value, (int, float)) and not isinstance(value, bool) and math.isfinite(value)
+
+
 def real(name: str, value: Any) -> float:
     """`value` as a float: ints, floats, numpy scalars and Fractions; never bools or strings."""
     if _is_bool(value) or not isinstance(value, numbers.Real):
@@ -86,30 +95,6 @@ def window(value: Any) -> Any:
 
 
 def requirement_arguments(pm: Any, ts: Any, sse: Any, gm: Any, overshoot: Any) -> tuple[Any, ...]:
-    """``(pm, ts, sse, gm, overshoot)`` of :func:`controlagent.requirements.requirements`, numbers made floats."""
+    """``(pm, ts, sse, gm, overshoot)`` of :func:`controlagent.control.requirements.requirements`, numbers made floats."""
     return (real("pm", pm), window(ts), optional_real("sse", sse), optional_real("gm", gm),
             optional_real("overshoot", overshoot))
-
-
-def design_arguments(options: dict[str, Any]) -> dict[str, Any]:
-    """The keyword arguments of :func:`controlagent.api.design`, normalised and bounded like the CLI's flags."""
-    from controlagent.limits import MAX_ITERATIONS
-
-    out = dict(options)
-    out["pm"], out["ts"], out["sse"], out["gm"], out["overshoot"] = requirement_arguments(
-        options["pm"], options["ts"], options.get("sse"), options.get("gm"), options.get("overshoot"))
-    out["seed"] = whole("seed", options.get("seed", 0), 0, 2**32 - 2)
-    out["temperature"] = optional_real("temperature", options.get("temperature"))
-    out["delay"] = optional_real("delay", options.get("delay"))
-    if options.get("max_iter") is not None:
-        out["max_iter"] = whole("max_iter", options["max_iter"], 1, MAX_ITERATIONS)
-    for key in ("backend", "model", "adapter", "base_url", "api_key_env"):
-        out[key] = name(key, options.get(key))
-    if options.get("protocol") is not None and not isinstance(options["protocol"], str):
-        raise ArgumentError(f"protocol must be a string, got {type(options['protocol']).__name__}")
-    for key in ("trust_router",):
-        if not isinstance(options.get(key, False), bool):
-            raise ArgumentError(f"{key} must be True or False")
-    if options.get("compact") is not None and not isinstance(options["compact"], bool):
-        raise ArgumentError("compact must be True, False or None")
-    return out

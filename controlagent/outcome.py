@@ -9,19 +9,20 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, ClassVar
 
 from controlagent.agents.loop import DesignResult
 from controlagent.agents.router import Route
-from controlagent.analysis import Performance
-from controlagent.loopshape import Controller
-from controlagent.plant import Plant
+from controlagent.control.evaluator import Performance
+from controlagent.control.loopshape import Controller
+from controlagent.control.plant import Plant
+from controlagent.outputs.display import Shown
 from controlagent.protocols import DEFAULT
-from controlagent.requirements import Requirements, Verdict
+from controlagent.control.requirements import Requirements, Verdict
 
 
 @dataclass(frozen=True, repr=False)
-class Design:
+class Design(Shown):
     """The outcome of :func:`controlagent.design`: the successful controller, or the best failed one and why.
 
     In a notebook it shows as a table (``_repr_html_``/``_repr_markdown_``): the outcome,
@@ -55,6 +56,7 @@ class Design:
         ``"computed"`` or ``"llm"``.
     """
 
+    shown_as: ClassVar[str] = "design"
     success: bool
     agent: int
     iterations: int
@@ -78,21 +80,6 @@ class Design:
     load_seconds: float = 0.0
     route_seconds: float = 0.0
     routing: str = "computed"
-
-    def __repr__(self) -> str:
-        from controlagent.display import design_repr
-
-        return design_repr(self)
-
-    def _repr_html_(self) -> str:
-        from controlagent.display import design_html
-
-        return design_html(self)
-
-    def _repr_markdown_(self) -> str:
-        from controlagent.display import design_markdown
-
-        return design_markdown(self)
 
     def plot(self, which: str | None = None, *, pade_order: int = 5) -> Any:
         """The Bode and step pictures of the designed loop, as matplotlib Figures.
@@ -122,7 +109,7 @@ class Design:
         >>> type(figs.bode).__mro__[1].__name__, len(figs.step.axes)
         ('Figure', 1)
         """
-        from controlagent.plots import figures_for
+        from controlagent.outputs.plots import figures_for
 
         return figures_for(self, which, pade_order)
 
@@ -138,7 +125,7 @@ class Design:
         (True, 1.0)
         """
         from controlagent.errors import ControlAgentError
-        from controlagent.plots import step_data
+        from controlagent.outputs.plots import step_data
 
         if self.controller is None or self.metrics is None or self.plant is None:
             raise ControlAgentError("no controller was produced, so there is no step response")
@@ -175,18 +162,18 @@ def design_outcome(g: Plant, req: Requirements, rt: Route, result: DesignResult,
 def _write_outputs(out: Path, plant: Plant, req: Requirements, rt: Route, result: DesignResult,
                    proposer: Any) -> tuple[Path, dict[str, str]]:
     """``report.md`` and, when there is a controller, ``bode.png`` and ``step.png``."""
-    from controlagent.report import design_report, metrics_table
+    from controlagent.outputs.report import design_report, metrics_table
 
     best = result.best
     plots: dict[str, str] = {}
     table = ""
     if best is not None and best.controller is not None and best.performance is not None:
-        from controlagent.plots import design_plots
+        from controlagent.outputs.plots import design_plots
 
         table = metrics_table(best.performance, best.assessment.verdicts if best.assessment else {})
         plots = {name: str(p) for name, p in design_plots(plant, best.controller, best.performance, out,
                                                           req).items()}
-    from controlagent.outputs import write_text
+    from controlagent.outputs.files import write_text
 
     report = out / "report.md"
     write_text(report, design_report(plant, req, rt, result, proposer.backend, proposer.model, proposer.adapter,

@@ -27,11 +27,10 @@ from controlagent.agents.loop import LoopOptions
 from controlagent.agents.proposers import ProposerKind, check_kind_protocol, proposer_kind, protocol_proposer
 from controlagent.agents.router import Route
 from controlagent.outcome import Design, design_outcome
-from controlagent.config import ConfigError, load_config
+from controlagent.catalog.config import ConfigError, load_config
 from controlagent.errors import ControlAgentError
-from controlagent.plant import as_plant
 from controlagent.protocols import DEFAULT, check_protocol
-from controlagent.requirements import requirements
+from controlagent.request import DesignRequest
 
 #: The routing choices: ``"computed"`` (from the plant) or ``"llm"`` (ask the model, cross-check).
 ROUTES: tuple[str, ...] = ("computed", "llm")
@@ -204,18 +203,25 @@ class Agent:
         whose ``load_seconds`` is the model load this call paid for (the agent's first
         design reports the initial load, later ones 0 unless the model had to be reloaded).
         """
+        from controlagent.request import design_request
+
+        request = design_request(plant, pm=pm, ts=ts, sse=sse, gm=gm, overshoot=overshoot, delay=delay,
+                                 max_iter=max_iter, seed=seed, temperature=temperature, compact=compact,
+                                 route=route, trust_router=trust_router)
+        return self.run(request, out=out, progress=progress)
+
+    def run(self, request: DesignRequest, *, out: str | Path | None = None,
+            progress: Callable[[str], Any] | None = None) -> Design:
+        """Design for a checked :class:`~controlagent.request.DesignRequest` (what :meth:`design` ends in)."""
         from controlagent.agents.loop import run_design
-        from controlagent.llm.base import check_sampling
-        from controlagent.outputs import prepare_dir
+        from controlagent.outputs.files import prepare_dir
 
         with self._lock:
             if self._closed:
                 raise ControlAgentError("this Agent is closed; make a new one")
-            g = as_plant(plant, delay=delay)
-            req = requirements(pm, ts, sse, gm, overshoot)
-            if max_iter is not None and (isinstance(max_iter, bool) or not isinstance(max_iter, int) or max_iter < 1):
-                raise ControlAgentError(f"max_iter must be a positive integer, got {max_iter!r}")
-            check_sampling(temperature=temperature, seed=seed)
+            g, req, o = request.plant, request.requirements, request.options
+            max_iter, seed, temperature, compact, route, trust_router = (
+                o.max_iter, o.seed, o.temperature, o.compact, o.route, o.trust_router)
             trust = self.trust_router if trust_router is None else trust_router
             mode = route_mode(self.kind, route if route is not None else (None if trust else self.route), trust)
             out_dir = prepare_dir(out, "--out directory") if out is not None else None
@@ -230,8 +236,8 @@ class Agent:
                 say(f"router: the LLM chose agent {rt.llm_agent}, the plant is class {rt.computed_agent}; "
                     f"using {rt.agent}")
             from controlagent.agents.specs import AGENTS
-            from controlagent.memory import describe_attempt
-            from controlagent.plant import AGENT_CLASSES
+            from controlagent.agents.memory import describe_attempt
+            from controlagent.control.plant import AGENT_CLASSES
 
             spec = AGENTS[rt.agent]
             say(f"agent {spec.number} ({AGENT_CLASSES[spec.number]}, routing {mode}), budget {max_iter or spec.budget}, "
@@ -247,7 +253,7 @@ class Agent:
             if trace_path is None:
                 result = run_design(g, req, proposer, spec, options, on_iteration=on_iteration)
             else:
-                from controlagent.trace import TraceWriter
+                from controlagent.outputs.trace_file import TraceWriter
 
                 trace_path.unlink(missing_ok=True)
                 with TraceWriter(trace_path) as tw:

@@ -23,7 +23,7 @@ from typing import Any
 from matplotlib.figure import Figure
 from matplotlib.ticker import MaxNLocator
 
-from controlagent.outputs import save_figure
+from controlagent.outputs.files import save_figure
 
 STYLES = [(m, ls) for ls in ("-", "--", ":") for m in ("o", "s", "^", "D", "v", "P", "X")]
 #: A value this many times the 90th percentile of the others (and above 100) is clipped.

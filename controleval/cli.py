@@ -12,9 +12,9 @@ from typing import List, Optional
 
 import typer
 
-from controlagent import cli_options as opt
-from controlagent.cli_errors import cli_command, fail
-from controlagent.outputs import out_dir_arg, out_file_arg
+from controlagent.cli import options as opt
+from controlagent.cli.exit_codes import cli_command, fail
+from controlagent.outputs.files import out_dir_arg, out_file_arg
 
 eval_app = typer.Typer(help="Run the ControlEval benchmark and report its scores.", no_args_is_help=True,
                        add_completion=False)

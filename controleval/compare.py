@@ -237,7 +237,7 @@ def write_comparison(run_dirs: Sequence[str | Path], out: str | Path | None = No
                      paper: Sequence[str] = ()) -> Comparison:
     """Write the markdown (default ``compare.md`` in the first run) and ``<stem>.png`` beside it."""
     runs = [load_run(p) for p in run_dirs]
-    from controlagent.outputs import check_out_file, prepare_dir, write_text
+    from controlagent.outputs.files import check_out_file, prepare_dir, write_text
 
     out = Path(out) if out is not None else runs[0].path / "compare.md"
     prepare_dir(out.parent)

@@ -27,8 +27,8 @@ from typing import TYPE_CHECKING, Any, Callable
 import numpy as np
 
 from controlagent.errors import ControlAgentError
-from controlagent.plant import Plant, parse_plant
-from controlagent.requirements import Requirements
+from controlagent.control.plant import Plant, parse_plant
+from controlagent.control.requirements import Requirements
 from controleval.tasks import ENGINEERING_TYPES
 
 if TYPE_CHECKING:
@@ -323,19 +323,11 @@ def load_suite() -> dict[str, list[Task]]:
 
 def main(argv: list[str] | None = None) -> None:
     """``python -m controleval.engineering --out DIR``: write the suite's files."""
-    import argparse
-    import sys
+    from controleval.tasks import write_suite
 
-    from controleval.tasks import save_tasks
-
-    ap = argparse.ArgumentParser(description="Write the engineering suite with a witness design per task.")
-    ap.add_argument("--out", required=True, help="directory for the <family>_data.json files")
-    ap.add_argument("--seed", type=int, default=0, help="seed of the witness searches and the margins (default 0)")
-    ap.add_argument("--quiet", action="store_true", help="no progress lines on stderr")
-    args = ap.parse_args(argv)
-    tasks = build_tasks(args.seed, None if args.quiet else sys.stderr)
-    save_tasks(tasks, args.out)
-    print(f"wrote {sum(map(len, tasks.values()))} tasks in {len(tasks)} families to {args.out}")
+    write_suite(argv,
+                "Write the engineering suite with a witness design per task.",
+                build_tasks, 0, "seed of the witness searches and the margins")
 
 
 if __name__ == "__main__":

@@ -36,12 +36,12 @@ Command line: ``python -m controleval.generate --seed 0 --out DIR`` writes the n
 from __future__ import annotations
 
 import argparse
-from typing import Callable
+from typing import Callable, Mapping
 
 import numpy as np
 
-from controlagent.plant import Plant
-from controlagent.requirements import Requirements
+from controlagent.control.plant import Plant
+from controlagent.control.requirements import Requirements
 from controleval.tasks import TASK_TYPES, Task, save_tasks
 
 TASKS_PER_TYPE = 50
@@ -97,35 +97,35 @@ def _task(task_type: str, tid: int, plant: Plant, pm: float, window: tuple[float
     return Task(task_type, tid, plant, req, gm_os[0], gm_os[1], metadata, scenario)
 
 
-def _first_order_stable(d: _Draw, n: int) -> dict[str, list[Task]]:
-    out: dict[str, list[Task]] = {f"first_order_stable_{m}": [] for m in MODES}
+def _by_speed(family: str, d: _Draw, n: int, windows: Mapping[str, tuple[float, float]],
+              draw: Callable[[], tuple[Plant, float, float]]) -> dict[str, list[Task]]:
+    """A stable family in its three speeds: ``draw()`` gives the plant, the PM floor and the time scale."""
+    out: dict[str, list[Task]] = {f"{family}_{m}": [] for m in MODES}
     for i in range(n):
-        a, b = d.u(0.1, 20.0), d.u(0.1, 20.0)
-        plant = Plant.from_coeffs([a], [1.0, b])
-        pm, gm_os = d.u(45.0, 90.0), d.margins()
-        ct = 3.0 / b
+        plant, pm, scale = draw()
+        gm_os = d.margins()
         for mode in MODES:
-            text = _METADATA["first_order_stable"].format(mode=_SPEED[mode])
-            out[f"first_order_stable_{mode}"].append(
-                _task(f"first_order_stable_{mode}", i, plant, pm, d.window(ct, FIRST_ORDER_WINDOWS[mode]),
-                      1e-4, gm_os, text, mode))
+            text = _METADATA[family].format(mode=_SPEED[mode])
+            out[f"{family}_{mode}"].append(
+                _task(f"{family}_{mode}", i, plant, pm, d.window(scale, windows[mode]), 1e-4, gm_os, text, mode))
     return out
+
+
+def _first_order_stable(d: _Draw, n: int) -> dict[str, list[Task]]:
+    def draw() -> tuple[Plant, float, float]:
+        a, b = d.u(0.1, 20.0), d.u(0.1, 20.0)
+        return Plant.from_coeffs([a], [1.0, b]), d.u(45.0, 90.0), 3.0 / b
+
+    return _by_speed("first_order_stable", d, n, FIRST_ORDER_WINDOWS, draw)
 
 
 def _second_order_stable(d: _Draw, n: int) -> dict[str, list[Task]]:
-    out: dict[str, list[Task]] = {f"second_order_stable_{m}": [] for m in MODES}
-    for i in range(n):
+    def draw() -> tuple[Plant, float, float]:
         zeta, wn, a = d.u(0.1, 0.99), d.u(0.1, 5.0), d.u(0.1, 20.0)
         den = [1.0, sig6(2 * zeta * wn), sig6(wn * wn)]
-        plant = Plant.from_coeffs([a], den)
-        pm, gm_os = d.u(45.0, 65.0), d.margins()
-        st = 8.0 / den[1]
-        for mode in MODES:
-            text = _METADATA["second_order_stable"].format(mode=_SPEED[mode])
-            out[f"second_order_stable_{mode}"].append(
-                _task(f"second_order_stable_{mode}", i, plant, pm, d.window(st, SECOND_ORDER_WINDOWS[mode]),
-                      1e-4, gm_os, text, mode))
-    return out
+        return Plant.from_coeffs([a], den), d.u(45.0, 65.0), 8.0 / den[1]
+
+    return _by_speed("second_order_stable", d, n, SECOND_ORDER_WINDOWS, draw)
 
 
 def _first_order_unstable(d: _Draw, n: int) -> dict[str, list[Task]]:

@@ -15,11 +15,11 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 from controlagent.agents.specs import BETA_B, BETA_L, OMEGA_L
-from controlagent.analysis import Performance, evaluate
+from controlagent.control.evaluator import Performance, measure
 from controlagent.errors import ControlAgentError
-from controlagent.loopshape import loop_shaping
-from controlagent.plant import Plant, parse_plant
-from controlagent.requirements import Requirements, assess
+from controlagent.control.loopshape import loop_shaping
+from controlagent.control.plant import Plant, parse_plant
+from controlagent.control.requirements import Requirements, assess
 
 if TYPE_CHECKING:
     from controleval.tasks import Task
@@ -89,7 +89,7 @@ def _search(plant: Plant, req: Requirements, rng: np.random.Generator, tries: in
         knobs = [float(4 / ts_mid * 10 ** rng.uniform(-1, 1.3)), float(10 ** rng.uniform(-0.5, 2)),
                  float(10 ** rng.uniform(0, 2))]
         try:
-            if assess(evaluate(plant, loop_shaping(plant, *knobs)), req).success:
+            if assess(measure(plant, loop_shaping(plant, *knobs)), req).success:
                 return [float(f"{v:.6g}") for v in knobs]
         except ControlAgentError:
             continue
@@ -116,7 +116,7 @@ def fastest_design(plant: Plant, pm: float, seed: int = 0, tries: int = 3000) ->
         knobs = [float(f"{v:.6g}") for v in (4 / ts_guess * 10 ** rng.uniform(-2, 1.5),
                                                10 ** rng.uniform(-0.5, 2), 10 ** rng.uniform(0, 2))]
         try:
-            perf = evaluate(plant, loop_shaping(plant, *knobs))
+            perf = measure(plant, loop_shaping(plant, *knobs))
         except ControlAgentError:
             continue
         if perf.stable and perf.phase_margin >= pm and perf.settling_time is not None:
@@ -144,7 +144,7 @@ def curate(seed: int = 0, progress: Any = None) -> list[tuple[Plant, Requirement
             req = Requirements(req.phase_margin_min, min(req.settling_time_min, 0.2 * ts),
                                float(f"{max(req.settling_time_max, 1.5 * ts):.4g}"), req.steadystate_error_max)
             what += f" (window widened to {req.settling_time_max:g} s, the fastest found design settles in {ts:.3g} s)"
-            witness = knobs if assess(evaluate(plant, loop_shaping(plant, *knobs)), req).success else None
+            witness = knobs if assess(measure(plant, loop_shaping(plant, *knobs)), req).success else None
             if witness is None:
                 continue
         out.append((plant, req, scenario, what, witness))
@@ -251,7 +251,7 @@ def _draw_plant(rng: np.random.Generator, unstable: bool) -> tuple[Plant, str]:
 def _feasible(plant: Plant, knobs: list[float], pm: float) -> Performance | None:
     """The measured loop when it is stable, keeps ``PM >= pm + 0.5``, settles and has no error."""
     try:
-        perf = evaluate(plant, loop_shaping(plant, *knobs))
+        perf = measure(plant, loop_shaping(plant, *knobs))
     except ControlAgentError:
         return None
     ok = (perf.stable and perf.phase_margin >= pm + _PM_SLACK and perf.settling_time is not None
@@ -349,7 +349,7 @@ def training_tasks(seed: int, n: int = 50) -> list[Task]:
             knobs, perf = found
             ts = perf.settling_time
             req = Requirements(pm, _sig(ts / rng.uniform(2, 4), 3), _sig(ts * rng.uniform(2, 4), 3), 1e-4)
-            if assess(evaluate(plant, loop_shaping(plant, *knobs)), req).success:
+            if assess(measure(plant, loop_shaping(plant, *knobs)), req).success:
                 break
         else:
             raise RuntimeError(f"no feasible plant in {_PLANT_DRAWS} draws for training task {i} (seed {seed})")

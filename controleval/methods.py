@@ -22,7 +22,6 @@ from __future__ import annotations
 
 import dataclasses
 import json
-import math
 import os
 import time
 from dataclasses import dataclass, field
@@ -34,15 +33,16 @@ from controlagent.agents.loop import (Answer, DesignContext, DesignResult, LoopO
                                       trace_iteration)
 from controlagent.agents.proposers import PROPOSERS, proposer_kind, protocol_proposer
 from controlagent.agents.specs import AGENTS
-from controlagent.analysis import evaluate
+from controlagent.control.evaluator import measure
 from controlagent.errors import ControlAgentError
-from controlagent.limits import MAX_ITERATIONS
+from controlagent.catalog.limits import MAX_ITERATIONS
 from controlagent.llm.base import check_sampling
 from controlagent.llm.factory import backend_info
-from controlagent.memory import Attempt
+from controlagent.agents.memory import Attempt
 from controlagent.protocols import ASSISTED, BY_NAME, DEFAULT, NO_LLM, PAPER, check_protocol
-from controlagent.requirements import assess
-from controlagent.trace import TraceWriter
+from controlagent.control.requirements import assess
+from controlagent.outputs.trace_file import TraceWriter
+from controlagent.arguments import finite_number
 from controleval import pidtune, simc
 from controleval.tasks import Task
 
@@ -215,10 +215,6 @@ def _is_int(value: Any) -> bool:
     return isinstance(value, int) and not isinstance(value, bool)
 
 
-def _is_number(value: Any) -> bool:
-    return isinstance(value, (int, float)) and not isinstance(value, bool) and math.isfinite(value)
-
-
 def _check_row(values: dict[str, Any]) -> None:
     """Refuse a stored row with a missing or mistyped field (ValueError naming the field)."""
     def bad(name: str, what: str) -> None:
@@ -240,7 +236,7 @@ def _check_row(values: dict[str, Any]) -> None:
     for name in ("success", "success_gm"):
         if not isinstance(values[name], bool):
             bad(name, "true or false")
-    if "seconds" in values and not (_is_number(values["seconds"]) and 0 <= values["seconds"] <= _MAX_ROW_NUMBER):
+    if "seconds" in values and not (finite_number(values["seconds"]) and 0 <= values["seconds"] <= _MAX_ROW_NUMBER):
         bad("seconds", "a finite number of seconds, at least 0")
     if "tokens" in values:
         tokens = values["tokens"]
@@ -249,11 +245,11 @@ def _check_row(values: dict[str, Any]) -> None:
             bad("tokens", "an object of whole token counts")
     parameters = values["parameters"]
     if parameters is not None and not (isinstance(parameters, dict) and all(
-            isinstance(k, str) and _is_number(v) for k, v in parameters.items())):
+            isinstance(k, str) and finite_number(v) for k, v in parameters.items())):
         bad("parameters", "null or an object of finite numbers")
     controller = values["controller"]
     if controller is not None and not (isinstance(controller, dict) and all(
-            isinstance(controller.get(k), list) and all(_is_number(c) for c in controller[k])
+            isinstance(controller.get(k), list) and all(finite_number(c) for c in controller[k])
             for k in ("num", "den"))):
         bad("controller", "null or {num: [...], den: [...]} of finite numbers")
     for name in ("metrics", "verdicts"):
@@ -431,7 +427,7 @@ class Solver:
             params = [g.kp, g.ki, g.kd, g.tf, tuned.wc] + ([c, ts] if c is not None else [])
             try:
                 k = g.controller()
-                perf = evaluate(task.plant, k)
+                perf = measure(task.plant, k)
                 attempt = Attempt(params, perf, assess(perf, req), k, tuned.note)
             except (ControlAgentError, ValueError, ArithmeticError) as exc:
                 attempt = Attempt(params, design=tuned.note, error=str(exc))

@@ -22,8 +22,8 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Collection, Iterable, Sequence
 
-from controlagent.requirements import Requirements, normalised_errors
-from controlagent.trace import read_trace
+from controlagent.control.requirements import Requirements, normalised_errors
+from controlagent.outputs.trace_file import read_trace
 from controleval.methods import TASK_RECORD, Row
 from controleval.tasks import ALL_TYPES, ENGINEERING_TYPES, TASK_TYPES, TUNING_TYPES
 

@@ -37,10 +37,10 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from controlagent.analysis import closed_loop, evaluate
+from controlagent.control.evaluator import closed_loop, measure
 from controlagent.errors import ControlAgentError
-from controlagent.loopshape import Controller
-from controlagent.plant import Plant
+from controlagent.control.loopshape import Controller
+from controlagent.control.plant import Plant
 
 #: The crossover is drawn as C / Ts with C uniform in this range (the paper's setup).
 C_RANGE = (3.0, 5.0)
@@ -160,7 +160,7 @@ def tune_bandwidth(plant: Plant, pm_min: float, design_pm: float, points: int = 
             k = gains.controller()
             if not _stable(plant, k):
                 continue
-            perf = evaluate(plant, k)
+            perf = measure(plant, k)
         except (ControlAgentError, ValueError, ArithmeticError, np.linalg.LinAlgError):
             continue
         if perf.stable and perf.phase_margin >= pm_min and perf.settling_time is not None:

@@ -19,7 +19,7 @@ import re
 from pathlib import Path
 from typing import Callable, Sequence
 
-from controlagent.outputs import check_out_file, prepare_dir, write_text
+from controlagent.outputs.files import check_out_file, prepare_dir, write_text
 from controleval import metrics
 from controleval.metrics import HEADINGS, OVERALL, Stats
 from controleval.rundata import COLUMNS, SHORT, RunData, cell, columns, load_run, md, reference_note, reference_rows

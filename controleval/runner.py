@@ -47,9 +47,9 @@ from typing import Any, Callable, Iterable, Iterator, Mapping, Sequence, TextIO
 
 from controlagent.agents.proposers import PROPOSERS, proposer_kind
 from controlagent.errors import ControlAgentError
-from controlagent.limits import MAX_JOBS, MAX_TRIALS, MAX_WORKERS
+from controlagent.catalog.limits import MAX_JOBS, MAX_TRIALS, MAX_WORKERS
 from controlagent.llm.runtime import physical_cores
-from controlagent.outputs import OutputError, open_fd, prepare_dir, write_text
+from controlagent.outputs.files import OutputError, open_fd, prepare_dir, write_text
 from controlagent.protocols import DEFAULT
 from controleval.batched import batch_size, solve_batched
 from controleval.membership import merged_ids
@@ -218,8 +218,8 @@ def _versions() -> dict[str, str]:
 
 
 def _file_entry(name: str, path: Path) -> dict[str, str]:
-    from controlagent.file_checks import file_sha256
-    from controlagent.models import load_registry
+    from controlagent.catalog.file_checks import file_sha256
+    from controlagent.catalog.models import load_registry
 
     entry = load_registry().entries.get(name)
     return {"name": name, "path": str(path), "sha256": entry.sha256 if entry is not None else file_sha256(path)}
@@ -237,7 +237,7 @@ def describe_backend(config: RunConfig) -> dict[str, Any]:
         return {"backend": kind.name, "model": kind.model, "adapter": None, "base_url": None, "files": {}}
     if not method.llm:
         return {"backend": "none", "model": method.name, "adapter": None, "base_url": None, "files": {}}
-    from controlagent.config import load_config
+    from controlagent.catalog.config import load_config
 
     cfg = load_config().with_overrides(backend=config.backend, model=config.model, adapter=config.adapter,
                                        base_url=config.base_url, api_key_env=config.api_key_env)
@@ -245,14 +245,14 @@ def describe_backend(config: RunConfig) -> dict[str, Any]:
     kind = proposer_kind(cfg.backend)
     if kind.remote:
         from controlagent.llm.openai_http import check_base_url
-        from controlagent.redact import redact_url
+        from controlagent.catalog.redact import redact_url
 
         check_base_url(cfg.base_url)
         base_url = redact_url(cfg.base_url)
     out: dict[str, Any] = {"backend": cfg.backend, "model": cfg.model, "adapter": cfg.adapter,
                            "base_url": base_url, "files": {}}
     if kind.local:
-        from controlagent.models import chosen_adapter, load_registry, resolve_model
+        from controlagent.catalog.models import chosen_adapter, load_registry, resolve_model
 
         registry = load_registry()
         model = resolve_model(cfg.model, registry)
@@ -290,7 +290,7 @@ def build_manifest(config: RunConfig, task_set: TaskSet, selected: Mapping[str, 
 
 def _redacted_manifest(manifest: dict[str, Any]) -> dict[str, Any]:
     """`manifest` with URL credentials and secret query values masked in ``base_url`` and every argv."""
-    from controlagent.redact import redact_url, redact_urls
+    from controlagent.catalog.redact import redact_url, redact_urls
 
     out = dict(manifest)
     if isinstance(out.get("base_url"), str):

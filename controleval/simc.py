@@ -5,7 +5,7 @@ by the half rule (:func:`reduce`); the SIMC rules then give ``Kc``, ``tau_I`` an
 of a series PI/PID from one closed-loop time constant ``tau_c`` (:func:`rules`), by
 default equal to the effective delay. :func:`design` expresses that controller in the
 project's family (crossover at the SIMC loop's own crossover, integral and lead zeros at
-``1/tau_I`` and ``1/tau_D``), measures it with :func:`controlagent.analysis.evaluate`, and
+``1/tau_I`` and ``1/tau_D``), measures it with :func:`controlagent.control.evaluator.measure`, and
 detunes ``tau_c`` step by step (:data:`DETUNE`) while the phase margin is short.
 """
 
@@ -17,10 +17,10 @@ from dataclasses import dataclass
 import numpy as np
 
 from controlagent.agents.specs import AGENTS
-from controlagent.analysis import Performance, evaluate
+from controlagent.control.evaluator import Performance, measure
 from controlagent.errors import ControlAgentError
-from controlagent.loopshape import Controller, loop_shaping
-from controlagent.plant import Plant
+from controlagent.control.loopshape import Controller, loop_shaping
+from controlagent.control.plant import Plant
 
 #: Multiples of the effective delay tried as ``tau_c``, in order, until the margin is met.
 DETUNE: tuple[float, ...] = (1.0, 1.25, 1.5, 2.0, 2.5, 3.0, 4.0, 5.0, 6.0, 8.0, 10.0, 12.0, 16.0, 20.0, 25.0, 32.0)
@@ -202,7 +202,7 @@ def _detuned(plant: Plant, model: Model, pm_min: float, detune: tuple[float, ...
         try:
             kn = knobs(plant, tuning)
             k = loop_shaping(plant, *kn)
-            perf = evaluate(plant, k)
+            perf = measure(plant, k)
         except (ControlAgentError, ValueError, ArithmeticError, np.linalg.LinAlgError) as exc:
             last = str(exc)
             continue

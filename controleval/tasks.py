@@ -18,15 +18,15 @@ from __future__ import annotations
 import hashlib
 import json
 import logging
-import math
 import os
 from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any, Mapping, Sequence
 
 from controlagent.errors import ControlAgentError
-from controlagent.plant import Plant
-from controlagent.requirements import Requirements
+from controlagent.control.plant import Plant
+from controlagent.control.requirements import Requirements
+from controlagent.arguments import finite_number
 
 log = logging.getLogger(__name__)
 
@@ -166,7 +166,7 @@ def _number(entry: Mapping[str, Any], key: str, where: str, optional: bool = Fal
     value = entry.get(key)
     if value is None and optional:
         return None
-    if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
+    if not finite_number(value):
         raise TaskFileError(f"{where}: {key!r} must be a finite number, got {value!r}")
     return float(value)
 
@@ -208,7 +208,7 @@ def task_from_json(entry: Any, task_type: str, where: str) -> Task:
     witness = entry.get("witness")
     if witness is not None:
         if not isinstance(witness, list) or not all(
-                not isinstance(v, bool) and isinstance(v, (int, float)) and math.isfinite(v) for v in witness):
+                finite_number(v) for v in witness):
             raise TaskFileError(f"{where}: 'witness' must be a list of finite numbers, got {witness!r}")
         witness = tuple(float(v) for v in witness)
     return Task(task_type, tid, plant, req, extra["gain_margin_min"], extra["overshoot_max"],
@@ -290,3 +290,21 @@ def save_tasks(tasks: Mapping[str, Sequence[Task]], directory: str | os.PathLike
         path.write_text(dumps_tasks(items), encoding="utf-8")
         written.append(path)
     return written
+
+
+def write_suite(argv: list[str] | None, description: str, build: Any, default_seed: int, seed_help: str) -> None:
+    """The ``--out DIR [--seed N] [--quiet]`` command that writes a generated suite's task files.
+
+    ``build(seed, progress)`` returns the tasks by family; progress lines go to stderr unless ``--quiet``.
+    """
+    import argparse
+    import sys
+
+    ap = argparse.ArgumentParser(description=description)
+    ap.add_argument("--out", required=True, help="directory for the <family>_data.json files")
+    ap.add_argument("--seed", type=int, default=default_seed, help=f"{seed_help} (default {default_seed})")
+    ap.add_argument("--quiet", action="store_true", help="no progress lines on stderr")
+    args = ap.parse_args(argv)
+    tasks = build(args.seed, None if args.quiet else sys.stderr)
+    save_tasks(tasks, args.out)
+    print(f"wrote {sum(map(len, tasks.values()))} tasks in {len(tasks)} families to {args.out}")

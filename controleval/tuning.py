@@ -24,7 +24,7 @@ from typing import TYPE_CHECKING, Any, Callable
 import numpy as np
 
 from controlagent.errors import ControlAgentError
-from controlagent.requirements import Requirements
+from controlagent.control.requirements import Requirements
 from controleval.engineering import TRAINING_SEED_MIN, scaled
 from controleval.tasks import TUNING_TYPES
 
@@ -208,19 +208,11 @@ def load_suite() -> dict[str, list[Task]]:
 
 def main(argv: list[str] | None = None) -> None:
     """``python -m controleval.tuning --out DIR``: write the set's files."""
-    import argparse
-    import sys
+    from controleval.tasks import write_suite
 
-    from controleval.tasks import save_tasks
-
-    ap = argparse.ArgumentParser(description="Write the tuning benchmark with SIMC's design as each task's witness.")
-    ap.add_argument("--out", required=True, help="directory for the <family>_data.json files")
-    ap.add_argument("--seed", type=int, default=EVAL_SEED, help=f"generator seed (default {EVAL_SEED})")
-    ap.add_argument("--quiet", action="store_true", help="no progress lines on stderr")
-    args = ap.parse_args(argv)
-    tasks = build_tasks(args.seed, None if args.quiet else sys.stderr)
-    save_tasks(tasks, args.out)
-    print(f"wrote {sum(map(len, tasks.values()))} tasks in {len(tasks)} families to {args.out}")
+    write_suite(argv,
+                "Write the tuning benchmark with SIMC's design as each task's witness.",
+                build_tasks, EVAL_SEED, "generator seed")
 
 
 if __name__ == "__main__":

@@ -12,7 +12,7 @@ from typing import Callable, Iterable, List, Optional
 
 import typer
 
-from controlagent.cli_errors import cli_command, fail, input_error
+from controlagent.cli.exit_codes import cli_command, fail, input_error
 from controlagent.protocols import DEFAULT, PAPER
 
 finetune_app = typer.Typer(help="Fine-tune small local models with LoRA on the expert's design traces.",

@@ -21,20 +21,20 @@ from typing import TYPE_CHECKING, Any, Callable, Iterable, Sequence, TextIO
 from controlagent.agents.loop import knob_values
 from controlagent.agents.rules import STEP_CONSTANTS, STEP_WORDS
 from controlagent.agents.specs import AGENTS
-from controlagent.arithmetic import slips
-from controlagent.brackets import false_brackets
+from controlagent.checks.arithmetic import slips
+from controlagent.checks.brackets import false_brackets
 from controlagent.errors import ControlAgentError
 from controlagent.finetune import dataset_out
 from controlagent.finetune.errors import FinetuneError
 from controlagent.finetune.moves import design_text, move_kind
 from controlagent.finetune.sources import per_source, teacher_protocols, teacher_seeds
 from controlagent.protocols import DEFAULT, get as get_protocol
-from controlagent.steps import step_defects
+from controlagent.checks.claims import step_defects
 from controlagent.finetune.traces import TraceDefect, read_records, unconfirmed
 
 if TYPE_CHECKING:
-    from controlagent.plant import Plant
-    from controlagent.requirements import Requirements
+    from controlagent.control.plant import Plant
+    from controlagent.control.requirements import Requirements
     from controleval.tasks import Task
 
 #: The seed of the evaluation task set (``controleval.runner.BUILTIN_SEED``); never trained on.
@@ -231,8 +231,8 @@ _BAD_RECORD = (ControlAgentError, ArithmeticError, ValueError, TypeError, KeyErr
 
 def _task_problem(task: dict[str, Any] | None) -> tuple[Plant, Requirements] | None:
     """The plant and requirements a trace's task record states, or None when it states no usable pair."""
-    from controlagent.plant import Plant
-    from controlagent.requirements import Requirements
+    from controlagent.control.plant import Plant
+    from controlagent.control.requirements import Requirements
 
     try:
         plant = task["plant"]  # type: ignore[index]
@@ -245,9 +245,9 @@ def _task_problem(task: dict[str, Any] | None) -> tuple[Plant, Requirements] | N
 def verified(records: Sequence[dict[str, Any]]) -> bool:
     """Whether the trajectory's final controller meets the task's requirements when Python
     measures it again from the trace's numbers alone (a trace's own ``success`` is not trusted)."""
-    from controlagent.analysis import evaluate
-    from controlagent.loopshape import Controller
-    from controlagent.requirements import assess
+    from controlagent.control.evaluator import measure
+    from controlagent.control.loopshape import Controller
+    from controlagent.control.requirements import assess
 
     problem = _task_problem(_task_record(records))
     final = next((r for r in reversed(records) if r.get("kind") == "final"), None)
@@ -256,7 +256,7 @@ def verified(records: Sequence[dict[str, Any]]) -> bool:
     try:
         ctrl = final["controller"]
         k = Controller.from_coeffs(ctrl["num"], ctrl["den"])
-        return assess(evaluate(problem[0], k), problem[1]).success
+        return assess(measure(problem[0], k), problem[1]).success
     except _BAD_RECORD:
         return False
 
@@ -274,8 +274,8 @@ class Trajectory:
 
 def _move_reader(task: dict[str, Any] | None) -> Callable[[dict[str, Any]], tuple[float, int] | None]:
     """A function giving a traced iteration's crossover and the move its settling time called
-    for (:func:`controlagent.memory.direction`), or None when it measured nothing."""
-    from controlagent.memory import direction
+    for (:func:`controlagent.agents.memory.direction`), or None when it measured nothing."""
+    from controlagent.agents.memory import direction
 
     problem = _task_problem(task)
     if problem is None:
@@ -299,7 +299,7 @@ def refused_target(r: dict[str, Any], moves: Sequence[tuple[float, int]],
     wrote has a wrong result, it names a bracket that the earlier designs (``moves``) contradict,
     or its steps do not give its knobs (``last``: the knobs measured before), use a number
     from nowhere or move the crossover against the last design's verdict
-    (:func:`controlagent.steps.step_defects`)."""
+    (:func:`controlagent.checks.claims.step_defects`)."""
     design = design_text(r.get("parsed"))
     if r.get("error") or slips(design) or false_brackets(design, moves):
         return True

@@ -42,7 +42,7 @@ def _foreign(folder: Path) -> list[str]:
 
 def check_out(out: Path, force: bool) -> None:
     """Refuse an ``--out`` the build must not write (before any trace is read)."""
-    from controlagent.outputs import check_folder
+    from controlagent.outputs.files import check_folder
 
     check_folder(out.parent, "--out's folder")
     if out.is_symlink():

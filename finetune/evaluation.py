@@ -30,7 +30,7 @@ def eval_plan(protocol: str, adapter: str | None = None, model: str | None = Non
     if reference is None:
         reference = ",".join(chosen.reference_methods)
     if adapter is None:
-        from controlagent.models import load_registry
+        from controlagent.catalog.models import load_registry
 
         adapter = load_registry().shipped_adapter(protocol)
         if adapter is None:

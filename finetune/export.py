@@ -141,7 +141,7 @@ def export(checkpoint: str | Path, out: str | Path, dtype: str = "f16", *, force
     import gguf
 
     from controlagent.finetune.export_target import check_target, replace_atomically
-    from controlagent.models import resolve_model
+    from controlagent.catalog.models import resolve_model
 
     if dtype not in ("f16", "f32"):
         raise FinetuneError(f"adapter dtype must be f16 or f32, got {dtype!r}")
@@ -206,7 +206,7 @@ def provenance(name: str, adapter: str | Path, checkpoint: str | Path) -> dict[s
     ``segments`` (start step, end step, seconds), the last ten training losses, and the
     validation loss at each checkpoint (``val_losses``) and at the end (``final_val_loss``).
     """
-    from controlagent.file_checks import sha256_file
+    from controlagent.catalog.file_checks import sha256_file
 
     meta = read_json(Path(checkpoint) / META)
     stats = (meta.get("dataset") or {}).get("stats") or {}
@@ -220,7 +220,7 @@ def provenance(name: str, adapter: str | Path, checkpoint: str | Path) -> dict[s
 
 def write_provenance(name: str, adapter: str | Path, checkpoint: str | Path) -> dict[str, Any]:
     """Write ``NAME.provenance.json`` beside the adapter (atomically; a symlink there is replaced, not followed)."""
-    from controlagent.outputs import write_text
+    from controlagent.outputs.files import write_text
 
     record = provenance(name, adapter, checkpoint)
     write_text(provenance_path(adapter), json.dumps(record, indent=2) + "\n")
@@ -229,7 +229,7 @@ def write_provenance(name: str, adapter: str | Path, checkpoint: str | Path) -> 
 
 def register(name: str, adapter: str | Path, checkpoint: str | Path, replace: bool = False) -> dict[str, Any]:
     """Register the adapter for its base model, with a provenance file beside it."""
-    from controlagent.models import add_model
+    from controlagent.catalog.models import add_model
 
     meta = read_json(Path(checkpoint) / META)
     add_model(name, adapter, adapter_for=meta["base"], replace=replace)
@@ -239,7 +239,7 @@ def register(name: str, adapter: str | Path, checkpoint: str | Path, replace: bo
 def record_scores(adapter: str, runs: dict[str, Path], command: list[str], label: str = "eval") -> Path:
     """Add the per-type ControlEval scores of ``runs`` (name -> run directory) to the adapter's
     provenance, under ``controleval[label]`` (one entry per evaluation folder)."""
-    from controlagent.models import resolve_model
+    from controlagent.catalog.models import resolve_model
     from controleval import metrics
     from controleval.rundata import load_run
 

@@ -54,7 +54,7 @@ def _link(out: Path) -> str:
 def check_target(checkpoint: Path, out: Path, *, force: bool = False, register_as: str | None = None,
                  base: Path | None = None) -> None:
     """Refuse an ``--out`` that export must not write (ExportTargetError, one line)."""
-    from controlagent.outputs import check_folder
+    from controlagent.outputs.files import check_folder
 
     check_folder(out.parent, "--out's folder")
     side = provenance_path(out)
@@ -83,7 +83,7 @@ def check_target(checkpoint: Path, out: Path, *, force: bool = False, register_a
 
 def _check_registered(out: Path, side: Path, force: bool, register_as: str | None) -> None:
     """Refuse writing over a registered model's file or provenance, but for re-registering it."""
-    from controlagent.models import load_registry, locate
+    from controlagent.catalog.models import load_registry, locate
 
     for entry in load_registry().entries.values():
         located = locate(entry)
@@ -100,7 +100,7 @@ def _check_registered(out: Path, side: Path, force: bool, register_as: str | Non
 
 def check_register(name: str, replace: bool) -> None:
     """Refuse a ``--register`` name that registration would refuse, before any file is written."""
-    from controlagent.models import load_registry
+    from controlagent.catalog.models import load_registry
 
     if not NAME.match(name):
         raise ExportTargetError(f"invalid model name {name!r}: use letters, digits, '.', '_' and '-'")

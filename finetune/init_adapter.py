@@ -42,7 +42,7 @@ def init_file(init_adapter: str, r: int | None = None, alpha: float | None = Non
     a LoRA adapter whose rank, alpha and targets are the recipe's (when given)."""
     if not init_adapter:
         return None
-    from controlagent.models import resolve_model
+    from controlagent.catalog.models import resolve_model
 
     where = f"init_adapter {init_adapter!r}"
     if is_path(init_adapter) or Path(init_adapter).expanduser().exists():

@@ -2,8 +2,8 @@
 
 The chat template, BOS/EOS texts and tokenizer all come from the same GGUF through
 llama.cpp (vocabulary only, no weights), with the same code
-(:func:`controlagent.llm.templates.model_template` and
-:func:`~controlagent.llm.templates.prompt_tokens`) as
+(:func:`controlagent.llm.chat_templates.model_template` and
+:func:`~controlagent.llm.chat_templates.prompt_tokens`) as
 :class:`controlagent.llm.llamacpp.LlamaCppBackend`, so the prompt a fine-tuned model
 learns on is byte-identical to the one it is later asked with.
 """
@@ -13,8 +13,8 @@ from __future__ import annotations
 from collections.abc import Mapping, Sequence
 from typing import Any
 
-from controlagent.llm.templates import model_template, prompt_tokens, token_text
-from controlagent.models import ResolvedModel, resolve_model
+from controlagent.llm.chat_templates import model_template, prompt_tokens, token_text
+from controlagent.catalog.models import ResolvedModel, resolve_model
 
 
 class PromptRenderer:
@@ -39,7 +39,7 @@ class PromptRenderer:
         return self.template.render([{"role": m["role"], "content": m["content"]} for m in messages])
 
     def prompt_tokens(self, prompt: str) -> list[int]:
-        """The prompt's tokens exactly as the llama.cpp backend reads them (:func:`~controlagent.llm.templates.prompt_tokens`)."""
+        """The prompt's tokens exactly as the llama.cpp backend reads them (:func:`~controlagent.llm.chat_templates.prompt_tokens`)."""
         return prompt_tokens(self.llama, prompt)
 
     def answer_tokens(self, answer: str) -> list[int]:

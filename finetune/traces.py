@@ -19,11 +19,12 @@ from typing import TYPE_CHECKING, Any, Sequence
 
 from controlagent.errors import ControlAgentError
 from controlagent.finetune.errors import FinetuneError
+from controlagent.arguments import finite_number
 
 if TYPE_CHECKING:
-    from controlagent.plant import Plant
+    from controlagent.control.plant import Plant
 
-#: The record kinds of trace schema version 1 (:mod:`controlagent.trace`).
+#: The record kinds of trace schema version 1 (:mod:`controlagent.outputs.trace_file`).
 KINDS = ("task", "route", "iteration", "resample", "final")
 TRACE_VERSION = 1
 #: Relative tolerance of a recomputed controller coefficient against the traced one.
@@ -32,10 +33,6 @@ COEFF_TOLERANCE = 1e-6
 
 class TraceDefect(FinetuneError):
     """A trace file holding a record this kit does not write (the message names file and line)."""
-
-
-def _number(value: Any) -> bool:
-    return isinstance(value, (int, float)) and not isinstance(value, bool) and math.isfinite(value)
 
 
 def _defect(record: dict[str, Any]) -> str | None:
@@ -92,7 +89,7 @@ def read_records(path: Path) -> list[dict[str, Any]]:
 
 
 def _close(a: Sequence[Any], b: Sequence[Any], rel: float) -> bool:
-    return len(a) == len(b) and all(_number(x) and _number(y) and math.isclose(x, y, rel_tol=rel, abs_tol=1e-12)
+    return len(a) == len(b) and all(finite_number(x) and finite_number(y) and math.isclose(x, y, rel_tol=rel, abs_tol=1e-12)
                                     for x, y in zip(a, b))
 
 
@@ -106,7 +103,7 @@ def unconfirmed(record: dict[str, Any], plant: Plant | None) -> str | None:
     from controlagent.agents.loop import knob_values
     from controlagent.agents.specs import AGENTS
     from controlagent.llm.schema import parse_answer
-    from controlagent.loopshape import Controller, loop_shaping
+    from controlagent.control.loopshape import Controller, loop_shaping
 
     parsed, error = parse_answer(record.get("raw_answer") or "")
     if error is not None or not isinstance(parsed, dict):

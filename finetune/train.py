@@ -30,7 +30,7 @@ from controlagent.finetune.checkpoints import (LAST, META, check_targets, clean_
 from controlagent.finetune.data import FinetuneError
 from controlagent.finetune.init_adapter import init_file as check_init
 from controlagent.finetune.init_adapter import resolve as resolve_init
-from controlagent.outputs import check_folder
+from controlagent.outputs.files import check_folder
 
 DEFAULT_TARGETS = ("q_proj", "k_proj", "v_proj", "o_proj")
 #: Third-party warnings that say nothing about the run; silenced inside :func:`train` only.
@@ -70,7 +70,7 @@ class Recipe:
 
     @classmethod
     def load(cls, path: str | Path) -> "Recipe":
-        from controlagent.config import read_settings_text
+        from controlagent.catalog.config import read_settings_text
 
         path = Path(path)
         text = read_settings_text(path, "recipe", FinetuneError)
@@ -151,7 +151,7 @@ def load_base(name: str) -> tuple[Any, Any]:
     import torch
     from transformers import AutoModelForCausalLM
 
-    from controlagent.models import resolve_model
+    from controlagent.catalog.models import resolve_model
 
     resolved = resolve_model(name)
     model = AutoModelForCausalLM.from_pretrained(str(resolved.path.parent), gguf_file=resolved.path.name,
@@ -322,7 +322,7 @@ def init_file(recipe: Recipe) -> Path | None:
 
 def _init_record(recipe: Recipe) -> dict[str, Any] | None:
     """Which adapter a run started from (name and sha256), for the provenance."""
-    from controlagent.file_checks import sha256_file
+    from controlagent.catalog.file_checks import sha256_file
 
     path = init_file(recipe)
     return {"adapter": recipe.init_adapter, "sha256": sha256_file(path)} if path else None
@@ -359,7 +359,7 @@ def architecture(cfg: Any) -> dict[str, Any]:
 
 def _meta(recipe: Recipe, resolved: Any, model: Any, step: int, history: History,
           init: dict[str, Any] | None) -> dict[str, Any]:
-    from controlagent.file_checks import sha256_file
+    from controlagent.catalog.file_checks import sha256_file
 
     cfg = model.config
     stats = Path(recipe.dataset) / "stats.json"

@@ -10,10 +10,10 @@ from hypothesis import given, strategies as st
 from scipy.integrate import solve_ivp
 from scipy.signal import tf2ss
 
-from controlagent.analysis import evaluate, pade
+from controlagent.control.evaluator import measure, pade
 from reference import expm_step, grid_figures, rk4_step
-from controlagent.loopshape import Controller, loop_shaping
-from controlagent.plant import Plant, parse_plant
+from controlagent.control.loopshape import Controller, loop_shaping
+from controlagent.control.plant import Plant, parse_plant
 
 
 def dense_settling(plant: Plant, k: Controller, t_end: float, n: int = 1_000_001) -> float:
@@ -35,7 +35,7 @@ def dense_settling(plant: Plant, k: Controller, t_end: float, n: int = 1_000_001
 def test_first_order_pi_cancelling_pole_is_analytic(a, b, kgain):
     """K = k (s+b)/s on a/(s+b) gives L = k a/s: PM 90, wc = ka, Ts = ln(50)/(ka)."""
     g = Plant.from_coeffs([a], [1, b])
-    perf = evaluate(g, Controller.from_coeffs([kgain, kgain * b], [1, 0]))
+    perf = measure(g, Controller.from_coeffs([kgain, kgain * b], [1, 0]))
     wc = kgain * a
     assert perf.stable
     assert perf.phase_margin == pytest.approx(90.0, abs=1e-9)
@@ -51,7 +51,7 @@ def test_loop_shaping_pi_with_matching_zero_matches_closed_form():
     """beta_b = omega_L / B puts the PI zero on the plant pole: same closed form."""
     g = parse_plant("19.95/(s+0.3897)")
     wl = 2.5
-    perf = evaluate(g, loop_shaping(g, wl, wl / 0.3897))
+    perf = measure(g, loop_shaping(g, wl, wl / 0.3897))
     assert perf.gain_crossover == pytest.approx(wl, rel=1e-12)
     assert perf.phase_margin == pytest.approx(90.0, abs=1e-9)
     assert perf.settling_time == pytest.approx(math.log(50) / wl, rel=1e-9)
@@ -61,7 +61,7 @@ def test_loop_shaping_pi_with_matching_zero_matches_closed_form():
 def test_standard_second_order_loop(zeta, wn):
     """L = wn^2/(s(s + 2 zeta wn)): textbook crossover, phase margin and overshoot."""
     g = Plant.from_coeffs([wn * wn], [1, 2 * zeta * wn, 0])
-    perf = evaluate(g, Controller.from_coeffs([1], [1]))
+    perf = measure(g, Controller.from_coeffs([1], [1]))
     x = math.sqrt(math.sqrt(1 + 4 * zeta ** 4) - 2 * zeta ** 2)
     assert perf.gain_crossover == pytest.approx(wn * x, rel=1e-10)
     assert perf.phase_margin == pytest.approx(math.degrees(math.atan(2 * zeta / x)), rel=1e-10)
@@ -85,7 +85,7 @@ DESIGNS = [
 def test_matches_python_control_on_stable_designs(text, wl, bb, bl):
     g = parse_plant(text)
     k = loop_shaping(g, wl, bb, bl)
-    perf = evaluate(g, k)
+    perf = measure(g, k)
     L = ct.tf(g.num, g.den) * ct.tf(k.num, k.den)
     gm, pm, _, wpc, wgc, _ = ct.stability_margins(L)
     assert perf.stable
@@ -111,7 +111,7 @@ def test_long_pi_tail_where_python_control_default_step_info_is_wrong():
     """
     g = Plant.from_coeffs([0.9368514162695847], [1, 0.9368514162695847])
     k = loop_shaping(g, 49.5895655552088, 21.632603482095654)
-    perf = evaluate(g, k)
+    perf = measure(g, k)
     T = ct.feedback(ct.tf(g.num, g.den) * ct.tf(k.num, k.den))
     default = ct.step_info(T)["SettlingTime"]
     dense = dense_settling(g, k, 20.0)
@@ -122,7 +122,7 @@ def test_long_pi_tail_where_python_control_default_step_info_is_wrong():
 def test_oscillatory_design_where_default_grid_quantises_ts():
     g = Plant.from_coeffs([2.188384845451645], [1, 2.188384845451645])
     k = loop_shaping(g, 42.33212211558327, 0.26159673663692184)
-    perf = evaluate(g, k)
+    perf = measure(g, k)
     T = ct.feedback(ct.tf(g.num, g.den) * ct.tf(k.num, k.den))
     dense = dense_settling(g, k, 20.0)
     assert perf.settling_time == pytest.approx(dense, rel=1e-6)
@@ -135,7 +135,7 @@ def test_multiple_gain_crossovers_near_a_lightly_damped_resonance():
     """A resonance at 5 rad/s pokes |L| above 1 again: three crossovers, all found."""
     g = Plant.from_coeffs([1.0], [1, 0.1, 25])
     k = Controller.from_coeffs([17.0, 17.0], [1, 0])
-    perf = evaluate(g, k)
+    perf = measure(g, k)
     w = np.geomspace(0.01, 100, 400_001)
     mag = np.abs(g.response(w) * k.response(w))
     dense_crossings = w[np.flatnonzero(np.diff(np.sign(mag - 1)))]
@@ -153,7 +153,7 @@ def test_multiple_gain_crossovers_near_a_lightly_damped_resonance():
 
 def test_phase_margin_uses_wrapped_convention_not_signed_minimum():
     """A crossover at L = 1∠+14° wraps to -166°, which is far from -1, not the worst."""
-    from controlagent.margins import _wrap_pm
+    from controlagent.control.margins import _wrap_pm
 
     assert _wrap_pm(14.0) == pytest.approx(-166.0)
     assert _wrap_pm(-120.0) == pytest.approx(60.0)
@@ -165,7 +165,7 @@ def test_phase_margin_uses_wrapped_convention_not_signed_minimum():
 def test_delay_margins_are_exact_and_differ_from_pade():
     g = parse_plant("8.79*exp(-0.14s)/(s+4)")
     k = loop_shaping(g, 4.0, 2.0)
-    perf = evaluate(g, k)
+    perf = measure(g, k)
     wc = perf.gain_crossover
     assert wc == pytest.approx(4.0, rel=1e-12)
     rational = g.num[0] / (1j * wc + 4) * k.response(wc)
@@ -198,7 +198,7 @@ def test_pade_step_vs_exact_delayed_simulation(order, tol):
     The evaluator's own figure comes from the exact delay whatever the order."""
     g = parse_plant("2*exp(-0.5s)/(s+1)")
     k = loop_shaping(g, 0.9, 1.5)
-    perf = evaluate(g, k, pade_order=order)
+    perf = measure(g, k, pade_order=order)
     t, y = rk4_step(g.num, g.den, k.num, k.den, g.delay, 8 * perf.settling_time, 0.5 / 400)
     ts_exact = grid_figures(t, y, 1.0)["settling_time"]
     pn, pd = pade(g.delay, order)
@@ -221,7 +221,7 @@ def test_pade_step_vs_exact_delayed_simulation(order, tol):
 
 def test_unstable_design_has_verdict_and_no_numbers():
     g = parse_plant("10/((s+1)(s-2))")
-    perf = evaluate(g, loop_shaping(g, 0.5, 3.0, 2.0))
+    perf = measure(g, loop_shaping(g, 0.5, 3.0, 2.0))
     assert not perf.stable
     assert perf.settling_time is None and perf.overshoot is None and perf.steadystate_error is None
     assert any("unstable" in n for n in perf.notes)
@@ -232,22 +232,22 @@ def test_unstable_plant_stabilised_needs_positive_gain():
     g = parse_plant("3/(s-2)")
     k = loop_shaping(g, 6.0, 3.0)
     assert k.params["Kp"] > 0
-    perf = evaluate(g, k)
+    perf = measure(g, k)
     assert perf.stable and perf.settling_time > 0
     assert perf.gain_margin == math.inf and perf.gain_margin_lower < 0
 
 
 def test_marginally_stable_loop_is_not_stable():
     g = Plant.from_coeffs([1.0], [1, 0, 1])
-    perf = evaluate(g, Controller.from_coeffs([0.5], [1]))
+    perf = measure(g, Controller.from_coeffs([0.5], [1]))
     assert not perf.stable and perf.settling_time is None
 
 
 def test_stability_margin_option():
     g = Plant.from_coeffs([1.0], [1, 0.005])
     k = Controller.from_coeffs([0.001], [1])
-    assert evaluate(g, k).stable
-    assert not evaluate(g, k, stability_margin=0.01).stable
+    assert measure(g, k).stable
+    assert not measure(g, k, stability_margin=0.01).stable
 
 
 # ----------------------------------------------------------------------------- properties
@@ -260,7 +260,7 @@ knob = st.floats(min_value=0.05, max_value=50)
        knob, st.floats(min_value=0, max_value=20), st.one_of(st.none(), st.floats(min_value=1, max_value=20)))
 def test_random_designs_never_raise_or_produce_nan(text, wl, bb, bl):
     g = parse_plant(text)
-    perf = evaluate(g, loop_shaping(g, wl, bb, bl))
+    perf = measure(g, loop_shaping(g, wl, bb, bl))
     d = perf.to_dict()
     json.dumps(d, allow_nan=False)
     if perf.stable and perf.settling_time is not None:

@@ -15,8 +15,8 @@ from typer.testing import CliRunner
 
 import controlagent as ca
 from controlagent.agents.proposers import PROPOSERS, make_proposer, proposer_kind
-from controlagent.cli import app
-from controlagent.config import ConfigError
+from controlagent.cli.app import app
+from controlagent.catalog.config import ConfigError
 
 ROOT = Path(__file__).resolve().parents[1]
 runner = CliRunner()
@@ -146,7 +146,7 @@ def test_importing_any_module_changes_no_global_state():
 
 def test_the_issues_threadpool_check_prints_true():
     code = ("import threadpoolctl, numpy; a = threadpoolctl.threadpool_info(); import controlagent, "
-            "controlagent.analysis; print(a == threadpoolctl.threadpool_info())")
+            "controlagent.control.evaluator; print(a == threadpoolctl.threadpool_info())")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
     assert out.stdout.strip() == "True"
 
@@ -154,7 +154,7 @@ def test_the_issues_threadpool_check_prints_true():
 def test_evaluate_pins_blas_only_while_it_runs():
     from threadpoolctl import threadpool_info
 
-    from controlagent import _blas
+    from controlagent.control import _blas
 
     seen = []
     original = _blas.single_thread_blas
@@ -172,7 +172,7 @@ def test_evaluate_pins_blas_only_while_it_runs():
         return Wrapped()
 
     before = threadpool_info()
-    import controlagent.analysis as analysis
+    import controlagent.control.evaluator as analysis
     analysis.single_thread_blas, saved = spy, analysis.single_thread_blas
     try:
         ca.evaluate("1/(s+1)", ([2, 2], [1, 0]))

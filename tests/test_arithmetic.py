@@ -5,10 +5,10 @@ import math
 from hypothesis import given, strategies as st
 
 from controlagent.agents.rules import stepwise
-from controlagent.arithmetic import digits, slips
-from controlagent.memory import number, round_to
-from controlagent.plant import parse_plant
-from controlagent.requirements import Requirements
+from controlagent.checks.arithmetic import digits, slips
+from controlagent.agents.memory import number, round_to
+from controlagent.control.plant import parse_plant
+from controlagent.control.requirements import Requirements
 
 positive = st.floats(1e-4, 1e4, allow_nan=False, allow_infinity=False).map(lambda x: round_to(x, 2))
 

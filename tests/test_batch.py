@@ -183,7 +183,7 @@ def test_finetune_collect_batches_on_the_embedded_model(llm_dirs: Path, tmp_path
     needs_llama_cpp()
     from typer.testing import CliRunner
 
-    from controlagent.cli import app
+    from controlagent.cli.app import app
 
     res = CliRunner().invoke(app, ["finetune", "collect", "--seeds", "1240", "--out", str(tmp_path), "--protocol",
                                    "paper", "--types", "first_order_stable_fast", "--limit", "2", "--batch", "2",

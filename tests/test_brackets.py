@@ -4,8 +4,8 @@ from hypothesis import given, strategies as st
 
 from controlagent.agents.loop import LoopOptions, run_design
 from controlagent.agents.proposers import RuleProposer
-from controlagent.brackets import MATCH_TOLERANCE, false_brackets
-from controlagent.memory import number, round_to
+from controlagent.checks.brackets import MATCH_TOLERANCE, false_brackets
+from controlagent.agents.memory import number, round_to
 from controleval.generate import generate
 
 

@@ -7,7 +7,7 @@ import sys
 import pytest
 from typer.testing import CliRunner
 
-from controlagent.cli import app
+from controlagent.cli.app import app
 
 runner = CliRunner()
 DEMO = ["19.95/(s+0.3897)", "--omega-l", "3", "--beta-b", "3.16", "--pm", "71.54", "--ts", "0.005:3.726"]
@@ -69,10 +69,10 @@ def test_debug_shows_the_traceback_of_every_error(args):
 
 
 def test_console_script_runs_and_help_is_light():
-    out = subprocess.run([sys.executable, "-m", "controlagent.cli", "evaluate", *DEMO],
+    out = subprocess.run([sys.executable, "-m", "controlagent.cli.app", "evaluate", *DEMO],
                          capture_output=True, text=True, timeout=60)
     assert out.returncode == 0 and "SUCCESS" in out.stdout
-    probe = ("import sys; from controlagent.cli import app; "
+    probe = ("import sys; from controlagent.cli.app import app; "
              "import typer.testing as t; t.CliRunner().invoke(app, ['--help']); "
              "print(sorted(m for m in ('matplotlib', 'llama_cpp', 'torch', 'control') if m in sys.modules))")
     mods = subprocess.run([sys.executable, "-c", probe], capture_output=True, text=True, timeout=60)

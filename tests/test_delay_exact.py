@@ -19,10 +19,10 @@ import pytest
 from hypothesis import HealthCheck, assume, given, settings
 from hypothesis import strategies as st
 
-from controlagent.analysis import evaluate
+from controlagent.control.evaluator import measure
 from controlagent.errors import EvaluationError
-from controlagent.loopshape import loop_shaping
-from controlagent.plant import Plant, parse_plant
+from controlagent.control.loopshape import loop_shaping
+from controlagent.control.plant import Plant, parse_plant
 
 OVERSHOOT_TOL = 0.1  # percentage points
 Y_TOL = 0.001  # fraction of the final value
@@ -98,7 +98,7 @@ def check_against_exact_integration(loop: tuple[Plant, float, float, float | Non
     plant, omega_l, beta_b, beta_l = loop
     k = loop_shaping(plant, omega_l, beta_b, beta_l)
     try:
-        perf = evaluate(plant, k)
+        perf = measure(plant, k)
     except EvaluationError:
         assume(False)
         return
@@ -137,7 +137,7 @@ def test_issue_17_reproduction_overshoots_as_the_exact_loop():
     """Padé-5 said 36.9% here; the exact delayed loop overshoots 42.6%."""
     g = parse_plant("exp(-0.15292s)/(s-0.3531)")
     k = loop_shaping(g, 6.0988, 0.88105, 17.3135)
-    perf = evaluate(g, k)
+    perf = measure(g, k)
     t, y = reference_step(g, k.num, k.den, 50)
     os_ref, ts_ref = reference_figures(t, y, 0.02)
     assert os_ref == pytest.approx(42.59, abs=0.02)
@@ -149,8 +149,8 @@ def test_issue_17_reproduction_overshoots_as_the_exact_loop():
 def test_every_allowed_pade_order_gives_the_same_exact_time_figures(order):
     g = parse_plant("exp(-0.15292s)/(s-0.3531)")
     k = loop_shaping(g, 6.0988, 0.88105, 17.3135)
-    ref = evaluate(g, k)
-    perf = evaluate(g, k, pade_order=order)
+    ref = measure(g, k)
+    perf = measure(g, k, pade_order=order)
     assert perf.stable and perf.overshoot == ref.overshoot and perf.settling_time == ref.settling_time
 
 
@@ -158,4 +158,4 @@ def test_every_allowed_pade_order_gives_the_same_exact_time_figures(order):
 def test_pade_orders_outside_the_sound_range_are_refused(order):
     g = parse_plant("exp(-0.1s)/(s+1)")
     with pytest.raises(EvaluationError, match="Padé order must be an integer from 1 to 8"):
-        evaluate(g, loop_shaping(g, 2.0, 2.0), pade_order=order)
+        measure(g, loop_shaping(g, 2.0, 2.0), pade_order=order)

@@ -5,12 +5,12 @@ import json
 import pytest
 from typer.testing import CliRunner
 
-from controlagent.analysis import evaluate
-from controlagent.cli import app
-from controlagent.loopshape import Controller
-from controlagent.plant import parse_plant
-from controlagent.requirements import Requirements, assess
-from controlagent.trace import read_trace
+from controlagent.control.evaluator import measure
+from controlagent.cli.app import app
+from controlagent.control.loopshape import Controller
+from controlagent.control.plant import parse_plant
+from controlagent.control.requirements import Requirements, assess
+from controlagent.outputs.trace_file import read_trace
 
 runner = CliRunner()
 DEMO = ["19.95/(s+0.3897)", "--pm", "71.54", "--ts", "0.005:3.726"]
@@ -75,7 +75,7 @@ def test_design_with_the_expert_solves_the_demo_plant(tmp_path):
     check_outputs_agree(out, payload)
     g = parse_plant(DEMO[0])
     k = Controller.from_coeffs(payload["controller"]["num"], payload["controller"]["den"])
-    assert assess(evaluate(g, k), Requirements(71.54, 0.005, 3.726, 1e-4)).success
+    assert assess(measure(g, k), Requirements(71.54, 0.005, 3.726, 1e-4)).success
 
 
 @pytest.mark.parametrize("args, message", [

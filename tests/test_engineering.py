@@ -7,9 +7,9 @@ from pathlib import Path
 
 import pytest
 
-from controlagent.analysis import evaluate
-from controlagent.loopshape import loop_shaping
-from controlagent.requirements import assess
+from controlagent.control.evaluator import measure
+from controlagent.control.loopshape import loop_shaping
+from controlagent.control.requirements import assess
 from controleval.engineering import CURATED, FAMILIES, build_tasks, load_suite, training_tasks
 from controleval.runner import load_task_set
 from controleval.tasks import dumps_tasks, task_key
@@ -21,7 +21,7 @@ def test_every_suite_task_is_proven_feasible_by_its_witness() -> None:
     assert all(len(tasks) == 5 for tasks in suite.values())
     for tasks in suite.values():
         for t in tasks:
-            perf = evaluate(t.plant, loop_shaping(t.plant, *t.witness))
+            perf = measure(t.plant, loop_shaping(t.plant, *t.witness))
             assert assess(perf, t.requirements).success, t.metadata
 
 
@@ -61,7 +61,7 @@ def test_training_tasks_are_feasible_seeded_and_never_the_suite() -> None:
         assert len(tasks) == 2
         for t in tasks:
             assert task_key(t) not in held
-            assert assess(evaluate(t.plant, loop_shaping(t.plant, *t.witness)), t.requirements).success
+            assert assess(measure(t.plant, loop_shaping(t.plant, *t.witness)), t.requirements).success
 
 
 def test_training_families_span_time_scales() -> None:
@@ -73,7 +73,7 @@ def test_training_families_span_time_scales() -> None:
 def test_eval_run_on_the_suite_reports_per_family(tmp_path: Path) -> None:
     from typer.testing import CliRunner
 
-    from controlagent.cli import app
+    from controlagent.cli.app import app
 
     out = tmp_path / "eng"
     res = CliRunner().invoke(app, ["eval", "run", "--tasks", "engineering", "--method", "expert", "--limit", "1",

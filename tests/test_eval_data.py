@@ -3,9 +3,9 @@
 from importlib import resources
 from pathlib import Path
 
-from controlagent.analysis import evaluate
-from controlagent.loopshape import loop_shaping
-from controlagent.requirements import assess
+from controlagent.control.evaluator import measure
+from controlagent.control.loopshape import loop_shaping
+from controlagent.control.requirements import assess
 from controleval.generate import generate
 from controleval.tasks import dumps_tasks, load_tasks
 
@@ -30,5 +30,5 @@ def test_every_higher_order_task_is_proven_feasible_by_its_witness():
     assert all(t.plant.order >= 3 for t in tasks)
     assert sum(not t.plant.is_stable for t in tasks) == 25
     for t in tasks:
-        perf = evaluate(t.plant, loop_shaping(t.plant, *t.witness))
+        perf = measure(t.plant, loop_shaping(t.plant, *t.witness))
         assert assess(perf, t.requirements).success, t.metadata

@@ -6,10 +6,10 @@ import re
 import pytest
 
 from controlagent.agents.loop import Answer
-from controlagent.analysis import evaluate
-from controlagent.loopshape import Controller
-from controlagent.plant import parse_plant
-from controlagent.requirements import Requirements, assess
+from controlagent.control.evaluator import measure
+from controlagent.control.loopshape import Controller
+from controlagent.control.plant import parse_plant
+from controlagent.control.requirements import Requirements, assess
 from controleval.generate import generate
 from controleval.methods import (METHODS, MethodError, Row, RunConfig, Solver, baseline_messages,
                                  coefficient_schema, examples, get_method)
@@ -36,7 +36,7 @@ def test_every_few_shot_example_is_a_correct_solution(task_type):
         plant = parse_plant(ex.plant)
         assert req.describe() == ex.requirements and str(plant) == ex.plant
         assert plant.agent == AGENT[re.sub(r"_(fast|moderate|slow)$", "", task_type)]
-        result = assess(evaluate(plant, Controller.from_coeffs(ex.num, ex.den)), req)
+        result = assess(measure(plant, Controller.from_coeffs(ex.num, ex.den)), req)
         assert result.success, f"{task_type}: {ex.plant}: {result.feedback()}"
 
 

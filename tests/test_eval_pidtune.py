@@ -6,9 +6,9 @@ import math
 import numpy as np
 import pytest
 
-from controlagent.analysis import evaluate
-from controlagent.plant import parse_plant
-from controlagent.requirements import assess
+from controlagent.control.evaluator import measure
+from controlagent.control.plant import parse_plant
+from controlagent.control.requirements import assess
 from controleval import pidtune
 from controleval.generate import generate
 
@@ -37,7 +37,7 @@ def test_too_little_plant_lag_gives_integral_only_with_more_margin():
     g = parse_plant("5/(s+2)")
     gains = pidtune.tune_at(g, 0.1, 60.0)    # plant lags 3 deg; 120 deg would be needed from K
     assert gains.kind == "I" and abs(loop_at(g, gains, 0.1)) == pytest.approx(1.0)
-    assert evaluate(g, gains.controller()).phase_margin > 85
+    assert measure(g, gains.controller()).phase_margin > 85
 
 
 def test_more_than_ninety_degrees_of_lead_is_out_of_reach():
@@ -57,7 +57,7 @@ def test_crossover_draws_are_seeded_per_task_and_trial():
 def test_higher_order_search_finds_a_stable_loop_meeting_the_margin():
     g = parse_plant("20/((s+1)(s+2)(s+5))")
     res = pidtune.tune(g, 45.0, None)
-    perf = evaluate(g, res.gains.controller())
+    perf = measure(g, res.gains.controller())
     assert perf.stable and perf.phase_margin >= 45.0
     assert res.wc == pytest.approx(perf.gain_crossover, rel=0.05)
 
@@ -72,7 +72,7 @@ def test_pidtune_per_type_on_a_generated_set_is_sane():
             wc, _, _ = pidtune.crossover_draw(0, 0, t, task.id, (r.settling_time_min, r.settling_time_max))
             res = pidtune.tune(task.plant, r.phase_margin_min, wc)
             if res.gains is not None:
-                ok += assess(evaluate(task.plant, res.gains.controller()), r).success
+                ok += assess(measure(task.plant, res.gains.controller()), r).success
         rates[t] = ok / len(items)
     print({t: round(v * 100) for t, v in rates.items()})
     assert rates["first_order_stable_moderate"] >= 0.75 and rates["first_order_w_delay"] >= 0.6

@@ -11,9 +11,9 @@ from pathlib import Path
 
 import pytest
 
-from controlagent.analysis import evaluate
-from controlagent.loopshape import Controller
-from controlagent.requirements import assess
+from controlagent.control.evaluator import measure
+from controlagent.control.loopshape import Controller
+from controlagent.control.requirements import assess
 from controleval.generate import generate
 from controleval.methods import Row, RunConfig
 from controleval.runner import (LOCK, RESULTS, ResultsFile, RunError, load_task_set, read_manifest, read_results,
@@ -114,7 +114,7 @@ def test_every_success_reverifies_from_scratch(task_dir, reference, tmp_path):
         if r.controller is None:
             assert not r.success
             continue
-        perf = evaluate(task.plant, Controller.from_coeffs(r.controller["num"], r.controller["den"]))
+        perf = measure(task.plant, Controller.from_coeffs(r.controller["num"], r.controller["den"]))
         assert assess(perf, task.requirements).success == r.success, r.key
         assert assess(perf, task.requirements_with_gain_margin()).success == r.success_gm, r.key
 

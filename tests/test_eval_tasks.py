@@ -5,8 +5,8 @@ import math
 
 import pytest
 
-from controlagent.plant import Plant
-from controlagent.requirements import Requirements
+from controlagent.control.plant import Plant
+from controlagent.control.requirements import Requirements
 from controleval.generate import PARAMETRIC_TYPES, generate
 from controleval.tasks import (TASK_TYPES, Task, TaskFileError, dumps_tasks, load_task_file, load_tasks,
                                save_tasks, task_file)

@@ -6,10 +6,10 @@ from pathlib import Path
 import pytest
 
 from controlagent.agents.expert import MAX_DESIGN_CHARS, Attempt, Proposal, candidates, propose
-from controlagent.analysis import evaluate
-from controlagent.loopshape import loop_shaping
-from controlagent.plant import parse_plant
-from controlagent.requirements import Requirements, assess
+from controlagent.control.evaluator import measure
+from controlagent.control.loopshape import loop_shaping
+from controlagent.control.plant import parse_plant
+from controlagent.control.requirements import Requirements, assess
 from controleval.generate import generate
 from controleval.tasks import load_task_file
 
@@ -30,7 +30,7 @@ DEMO_REQ = Requirements(71.54, 0.005, 3.726, 1e-4)
 
 def measured(plant, req, parameter):
     """An Attempt measured from scratch, as the loop's memory would hold it."""
-    perf = evaluate(plant, loop_shaping(plant, *parameter))
+    perf = measure(plant, loop_shaping(plant, *parameter))
     return Attempt(list(parameter), perf, assess(perf, req))
 
 
@@ -47,7 +47,7 @@ def check_bounds(agent, p: Proposal):
 def test_solves_the_demo_plant_verified_from_scratch():
     ok, k, attempts = run_expert((DEMO, DEMO_REQ), 10)
     assert ok and k == 1
-    perf = evaluate(DEMO, loop_shaping(DEMO, *attempts[-1].parameter))
+    perf = measure(DEMO, loop_shaping(DEMO, *attempts[-1].parameter))
     assert perf.stable
     assert perf.phase_margin >= 71.54
     assert 0.005 <= perf.settling_time <= 3.726
@@ -98,7 +98,7 @@ def test_short_phase_margin_adds_phase():
     assert short.assessment.failed == ["phase_margin"]
     w, bb, bl = propose(3, plant, req, [short]).parameter
     assert bl > 1.0 or bb > 3.162 or w < 3.0
-    expected_pm = evaluate(plant, loop_shaping(plant, w, bb, bl)).phase_margin
+    expected_pm = measure(plant, loop_shaping(plant, w, bb, bl)).phase_margin
     assert expected_pm >= 60
 
 
@@ -120,7 +120,7 @@ def test_unstable_loop_moves_toward_the_stability_bound():
     p = propose(2, plant, req, [unstable])
     assert p.parameter[0] > 2.0
     assert "unstable" in p.design
-    assert evaluate(plant, loop_shaping(plant, *p.parameter)).stable
+    assert measure(plant, loop_shaping(plant, *p.parameter)).stable
 
     delayed = parse_plant("2*exp(-0.5s)/(s+1)")
     req = Requirements(30, 2.0, 20.0, 1e-2)

@@ -51,7 +51,7 @@ def _first_iterations(run_dir: Path) -> dict[tuple[str, int], dict]:
 def test_teacher_perturbed_pass_reruns_exactly_the_perturbed_share(tmp_path: Path) -> None:
     from typer.testing import CliRunner
 
-    from controlagent.cli import app
+    from controlagent.cli.app import app
 
     types = "first_order_stable_fast,second_order_unstable"
     res = CliRunner().invoke(app, ["finetune", "teacher", "--seeds", "1237", "--out", str(tmp_path), "--types", types,
@@ -88,15 +88,15 @@ def test_perturbed_share_is_exact_and_seeded() -> None:
 
 def measured(plant: dict, knobs: list[float]) -> dict | None:
     """The controller the loop measured for ``knobs`` on ``plant`` (as a trace records it)."""
-    from controlagent.loopshape import loop_shaping
-    from controlagent.plant import Plant
+    from controlagent.control.loopshape import loop_shaping
+    from controlagent.control.plant import Plant
 
     return loop_shaping(Plant.from_coeffs(plant["num"], plant["den"], plant.get("delay", 0.0)), *knobs).to_dict()
 
 
 def test_an_answer_with_a_wrong_written_step_is_not_a_target(tmp_path: Path) -> None:
     from controlagent.finetune.data import trajectory_from_trace
-    from controlagent.trace import TraceWriter
+    from controlagent.outputs.trace_file import TraceWriter
 
     chat = [{"role": "user", "content": "Plant: G(s) = 5/(s + 2)\nTried: #1 [0.45, 3]"}]
     plant = {"num": [5.0], "den": [1.0, 2.0], "delay": 0.0}
@@ -116,7 +116,7 @@ def test_an_answer_with_a_wrong_written_step_is_not_a_target(tmp_path: Path) -> 
 
 def test_a_false_bracket_a_wrong_way_or_an_unmeasured_answer_is_not_a_target(tmp_path: Path) -> None:
     from controlagent.finetune.data import trajectory_from_trace
-    from controlagent.trace import TraceWriter
+    from controlagent.outputs.trace_file import TraceWriter
 
     chat = [{"role": "user", "content": "Plant: G(s) = 19.95/(s + 0.3897)\nTried: #1 [0.5, 3] #2 [1, 3] #3 [1.5, 3] "
                                         "#4 [0.75, 3]"}]
@@ -143,7 +143,7 @@ def test_a_false_bracket_a_wrong_way_or_an_unmeasured_answer_is_not_a_target(tmp
 
 def test_steps_that_do_not_give_the_knobs_or_use_numbers_from_nowhere_are_not_targets(tmp_path: Path) -> None:
     from controlagent.finetune.data import trajectory_from_trace
-    from controlagent.trace import TraceWriter
+    from controlagent.outputs.trace_file import TraceWriter
 
     chat = [{"role": "user", "content": "Need: stable, PM >= 60 deg, Ts in [0.0002, 0.08994] s\nTried: #1 [120, 3] #2 [240, 30]"}]
     steps = [("start: 12/0.1 = 120; beta_b 3", [120.0, 3.0], 0.2),  # 0.08994 is 0.09 to one digit, never 0.1
@@ -287,7 +287,7 @@ def check_init_adapter_round_trip(recipe: object, final: Path, adapter: Path) ->
         assert np.array_equal(value.astype(np.float16), second[name].astype(np.float16)), name
     with pytest.raises(FinetuneError, match="the recipe says r=8"):
         initialise(model, dataclasses.replace(again, r=8))
-    from controlagent.file_checks import sha256_file
+    from controlagent.catalog.file_checks import sha256_file
     from controlagent.finetune.train import train
 
     more = train(dataclasses.replace(again, out=str(final.parent / "again"), max_steps=1), progress=False)
@@ -301,7 +301,7 @@ def test_finetune_eval_compares_base_and_adapter_on_the_same_tasks(tmp_path: Pat
     needs_llama_cpp()
     from typer.testing import CliRunner
 
-    from controlagent.cli import app
+    from controlagent.cli.app import app
 
     out = tmp_path / "cmp"
     args = ["finetune", "eval", "--out", str(out), "--types", "first_order_stable_fast,second_order_unstable",
@@ -326,7 +326,7 @@ def test_data_refuses_traces_of_evaluation_tasks_by_content(tmp_path: Path) -> N
     pytest.importorskip("datasets")
     from typer.testing import CliRunner
 
-    from controlagent.cli import app
+    from controlagent.cli.app import app
     from controleval.runner import load_task_set
     from controleval.tasks import save_tasks
 
@@ -399,7 +399,7 @@ def test_distillation_from_an_endpoint_to_a_local_adapter(isolated_home: Path, m
     from llm_fixtures import free_port, stop, wait_ready
     from typer.testing import CliRunner
 
-    from controlagent.cli import app
+    from controlagent.cli.app import app
     from controlagent.finetune.train import Recipe, train
     from controlagent.llm.llamacpp import LlamaCppBackend
 

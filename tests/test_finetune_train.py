@@ -20,7 +20,7 @@ import pytest
 from llm_fixtures import SMOLLM2, needs_llama_cpp
 from typer.testing import CliRunner
 
-from controlagent.cli import app
+from controlagent.cli.app import app
 
 for _module in ("torch", "transformers", "peft", "datasets", "safetensors"):
     pytest.importorskip(_module)
@@ -34,7 +34,7 @@ def tiny_base(name: str) -> tuple[Any, Any]:
     import torch
     from transformers import LlamaConfig, LlamaForCausalLM
 
-    from controlagent.models import resolve_model
+    from controlagent.catalog.models import resolve_model
 
     torch.manual_seed(0)
     config = LlamaConfig(vocab_size=49152, hidden_size=16, intermediate_size=32, num_hidden_layers=2,
@@ -176,7 +176,7 @@ def test_third_party_noise_is_silenced_inside_train_only() -> None:
 @pytest.mark.parametrize("path", sorted((Path(__file__).parent.parent / "finetune" / "recipes").glob("*.toml")),
                          ids=lambda p: p.stem)
 def test_shipped_recipes_load_and_train_a_registered_base_on_runs_data(path: Path) -> None:
-    from controlagent.models import load_registry
+    from controlagent.catalog.models import load_registry
 
     recipe = T.Recipe.load(path)
     assert load_registry().get(recipe.base).kind == "model"
@@ -251,7 +251,7 @@ def _export(*args: str) -> Any:
 
 
 def _digests(folder: Path) -> dict[str, str]:
-    from controlagent.file_checks import sha256_file
+    from controlagent.catalog.file_checks import sha256_file
 
     return {p.name: sha256_file(p) for p in sorted(folder.iterdir()) if p.is_file()}
 
@@ -292,8 +292,8 @@ def test_export_never_writes_into_its_input_or_through_a_link(trained: Path, iso
 
 
 def test_export_keeps_registered_and_shipped_files_whole(trained: Path, isolated_home: Path) -> None:
-    from controlagent.file_checks import sha256_file
-    from controlagent.models import load_registry, locate
+    from controlagent.catalog.file_checks import sha256_file
+    from controlagent.catalog.models import load_registry, locate
 
     out = isolated_home / "mine.gguf"
     assert _export(str(trained), "--out", str(out), "--register", "mine").exit_code == 0

@@ -5,9 +5,9 @@ import math
 import numpy as np
 import pytest
 
-from controlagent.analysis import evaluate
-from controlagent.loopshape import loop_shaping
-from controlagent.requirements import assess
+from controlagent.control.evaluator import measure
+from controlagent.control.loopshape import loop_shaping
+from controlagent.control.requirements import assess
 from controleval.higher_order import TRAINING_SEED_MIN, curated, training_tasks
 from controleval.tasks import dumps_tasks, load_tasks, save_tasks
 
@@ -44,7 +44,7 @@ def test_even_ids_stable_odd_ids_unstable_by_their_poles(tasks):
 
 def test_every_task_is_proven_feasible_by_its_witness(tasks):
     for t in tasks:
-        perf = evaluate(t.plant, loop_shaping(t.plant, *t.witness))
+        perf = measure(t.plant, loop_shaping(t.plant, *t.witness))
         assert assess(perf, t.requirements).success, t.metadata
         req = t.requirements
         assert req.settling_time_min < perf.settling_time < req.settling_time_max

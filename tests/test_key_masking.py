@@ -22,7 +22,7 @@ import pytest
 from llm_fixtures import KEY_ENV
 from typer.testing import CliRunner
 
-from controlagent.cli import app
+from controlagent.cli.app import app
 from controlagent.llm.errors import BackendError
 from controlagent.llm.openai_http import OpenAIHttpBackend
 

@@ -17,7 +17,7 @@ import pytest
 from llm_fixtures import write_gguf, write_lora
 from typer.testing import CliRunner
 
-from controlagent.cli import app
+from controlagent.cli.app import app
 from controlagent.finetune import checkpoints as C
 
 runner = CliRunner()

@@ -100,3 +100,9 @@ def test_protocol_names_are_written_only_in_protocols_py() -> None:
 def test_no_module_is_over_the_line_limit(name: str) -> None:
     lines = len(MODULES[name].read_text("utf-8").splitlines())
     assert lines <= MAX_LINES, f"{MODULES[name].relative_to(ROOT)} has {lines} lines; split it by job"
+
+
+def test_the_top_of_controlagent_holds_at_most_15_modules() -> None:
+    """Every module past the library API lives in the folder of its layer (docs/layout.md)."""
+    top = sorted(p.name for p in (ROOT / "controlagent").glob("*.py"))
+    assert len(top) <= 15, top

@@ -9,7 +9,7 @@ from pathlib import Path
 
 import pytest
 
-from controlagent.config import ConfigError, LLMConfig, cache_dir, config_dir, config_file, load_config
+from controlagent.catalog.config import ConfigError, LLMConfig, cache_dir, config_dir, config_file, load_config
 from controlagent.llm import ChatBackend, ChatRequest, Completion, make_backend, register_backend
 from controlagent.llm.factory import _BACKENDS, available_backends, backend_info
 from controlagent.llm.openai_http import OpenAIHttpBackend
@@ -133,7 +133,7 @@ def test_help_and_listing_do_not_import_llama_cpp(isolated_home: Path) -> None:
     code = (
         "import sys\n"
         "from typer.testing import CliRunner\n"
-        "from controlagent.cli import app\n"
+        "from controlagent.cli.app import app\n"
         "runner = CliRunner()\n"
         "assert runner.invoke(app, ['--help']).exit_code == 0\n"
         "assert runner.invoke(app, ['models', 'list']).exit_code == 0\n"

@@ -18,7 +18,7 @@ import pytest
 from llm_fixtures import (DESIGN_MESSAGES, DESIGN_SCHEMA, KEY_ENV, LlamaServer, Scripted, completion_body, free_port,
                           scripted_server, smollm2_file)
 
-from controlagent.config import ConfigError
+from controlagent.catalog.config import ConfigError
 from controlagent.llm.errors import BackendError
 from controlagent.llm.openai_http import OpenAIHttpBackend
 from controlagent.llm.trace import JsonlTrace

@@ -12,14 +12,14 @@ from llm_fixtures import DESIGN_MESSAGES, DESIGN_SCHEMA, RAMBLING_MESSAGES, SMOL
 from controlagent.llm.errors import LLMError, SchemaError
 from controlagent.llm.llamacpp import LlamaCppBackend
 from controlagent.llm.runtime import extra_buffers_enabled, physical_cores
-from controlagent.models import ModelError, add_model
+from controlagent.catalog.models import ModelError, add_model
 
 SAY_HELLO = [{"role": "user", "content": "Say hello."}]
 
 
 def template(source: str) -> Any:
     needs_llama_cpp()
-    from controlagent.llm.templates import ChatTemplate
+    from controlagent.llm.chat_templates import ChatTemplate
 
     return ChatTemplate(source)
 
@@ -82,7 +82,7 @@ def test_template_that_loses_user_content_is_refused() -> None:
 
 
 def test_shipped_gemma_template_keeps_the_system_message() -> None:
-    from controlagent.models import chat_template_text, load_registry
+    from controlagent.catalog.models import chat_template_text, load_registry
 
     source = chat_template_text(load_registry().get("gemma-3-270m"))
     assert source is not None
@@ -111,7 +111,8 @@ def test_bounded_grammar_ends_the_answer_within_its_bound(local_backend: LlamaCp
 
 @pytest.mark.llm
 def test_backends_share_the_loaded_model(local_backend: LlamaCppBackend) -> None:
-    again = LlamaCppBackend(SMOLLM2, n_ctx=2048, adapter="none")
+    # the same thread count: left out, it follows the load average, which other work moves
+    again = LlamaCppBackend(SMOLLM2, n_ctx=2048, adapter="none", n_threads=local_backend._key.n_threads)
     assert again._loaded() is local_backend._loaded()
     assert again.model_id == SMOLLM2
 

@@ -14,7 +14,7 @@ from pathlib import Path
 import pytest
 from llm_fixtures import DESIGN_MESSAGES, SMOLLM2, free_port, needs_llama_cpp, smollm2_file, stop, write_lora
 
-from controlagent.models import ModelError, add_model, resolve_model
+from controlagent.catalog.models import ModelError, add_model, resolve_model
 
 SHIPPED_ADAPTER = "controlagent-smollm2-135m"
 

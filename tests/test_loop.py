@@ -5,10 +5,10 @@ import json
 
 from controlagent.agents.loop import Answer, LoopOptions, build_messages, run_design
 from controlagent.agents.specs import AGENTS
-from controlagent.memory import DesignMemory
-from controlagent.plant import parse_plant
-from controlagent.requirements import Requirements
-from controlagent.trace import TraceWriter, read_trace
+from controlagent.agents.memory import DesignMemory
+from controlagent.control.plant import parse_plant
+from controlagent.control.requirements import Requirements
+from controlagent.outputs.trace_file import TraceWriter, read_trace
 
 DEMO = parse_plant("19.95/(s+0.3897)")
 REQ = Requirements(71.54, 0.005, 3.726, 1e-4)

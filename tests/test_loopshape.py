@@ -6,8 +6,8 @@ import numpy as np
 import pytest
 
 from controlagent.errors import ControllerError
-from controlagent.loopshape import Controller, gain_sign, loop_shaping
-from controlagent.plant import parse_plant
+from controlagent.control.loopshape import Controller, gain_sign, loop_shaping
+from controlagent.control.plant import parse_plant
 
 
 @pytest.mark.parametrize("text", ["19.95/(s+0.3897)", "3/(s-2)", "4/(s^2+0.4s+4)", "225/(s^3+14.2s^2+46s+40)",

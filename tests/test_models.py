@@ -12,9 +12,9 @@ import tomllib
 from llm_fixtures import GEMMA, SMOLLM2, needs_gemma, needs_llama_cpp, smollm2_file, write_gguf
 from typer.testing import CliRunner
 
-from controlagent import file_checks, models
-from controlagent.cli import app
-from controlagent.models import ModelError, add_model, dump_toml, ensure_file, load_registry, resolve_model, status
+from controlagent.catalog import file_checks, models
+from controlagent.cli.app import app
+from controlagent.catalog.models import ModelError, add_model, dump_toml, ensure_file, load_registry, resolve_model, status
 
 runner = CliRunner()
 

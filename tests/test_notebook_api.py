@@ -13,8 +13,8 @@ from typer.testing import CliRunner
 
 import controlagent as ca
 from controlagent.agents.proposers import PROPOSERS
-from controlagent.cli import app
-from controlagent.config import ConfigError
+from controlagent.cli.app import app
+from controlagent.catalog.config import ConfigError
 from controlagent.session import cached_agents
 from llm_fixtures import needs_llama_cpp
 

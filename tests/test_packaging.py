@@ -33,7 +33,7 @@ def test_wheel_contains_all_data_files(wheel):
     assert expected, "no data files found to check"
     missing = [e for e in expected if e not in names]
     assert not missing, f"not shipped in the wheel: {missing}"
-    assert "controlagent/cli.py" in names and "controleval/__init__.py" in names
+    assert "controlagent/cli/app.py" in names and "controleval/__init__.py" in names
 
 
 def test_installed_wheel_runs_outside_the_checkout(wheel, tmp_path):

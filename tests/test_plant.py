@@ -7,8 +7,8 @@ import pytest
 from hypothesis import given, strategies as st
 
 from controlagent.errors import PlantError
-from controlagent.plant import Plant, classify, parse_plant
-from controlagent.rational import poly_to_str
+from controlagent.control.plant import Plant, classify, parse_plant
+from controlagent.control.rational import poly_to_str
 
 
 @pytest.mark.parametrize("text, num, den, delay", [
@@ -141,7 +141,7 @@ def test_random_text_parses_or_raises_plant_error(text):
 def test_python_control_coefficients_are_taken_exactly() -> None:
     import control as ct
 
-    from controlagent.plant import as_plant
+    from controlagent.control.plant import as_plant
 
     g = as_plant(ct.tf([1], [1, 1e6, 1e-7]))
     assert g == parse_plant("1/(s^2 + 1e6 s + 1e-7)")
@@ -157,7 +157,7 @@ def test_python_control_and_scipy_plants_keep_every_coefficient(num: list[float]
     import control as ct
     from scipy import signal
 
-    from controlagent.plant import as_plant
+    from controlagent.control.plant import as_plant
 
     den = [1.0, *tail]
     num = num[: len(den)]

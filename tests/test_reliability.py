@@ -30,15 +30,15 @@ from hypothesis import strategies as st
 from llm_fixtures import DESIGN_SCHEMA, KEY_ENV, completion_body, write_gguf
 from typer.testing import CliRunner
 
-from controlagent import limits
-from controlagent.analysis import evaluate
-from controlagent.cli import app
+from controlagent.catalog import limits
+from controlagent.control.evaluator import measure
+from controlagent.cli.app import app
 from controlagent.errors import ControlAgentError
 from controlagent.llm.base import FINISH_REASONS
 from controlagent.llm.openai_http import OpenAIHttpBackend
 from controlagent.llm.schema import parse_answer, validate
-from controlagent.loopshape import loop_shaping
-from controlagent.plant import Plant, parse_plant
+from controlagent.control.loopshape import loop_shaping
+from controlagent.control.plant import Plant, parse_plant
 
 runner = CliRunner()
 SECRET = "sk-reliability-0123456789abcdef"
@@ -102,7 +102,7 @@ def test_evaluator_gives_a_measurement_or_a_clear_error_in_bounded_time(
 ) -> None:
     try:
         plant = Plant.from_coeffs(num, den, delay)
-        perf = timed(lambda: evaluate(plant, loop_shaping(plant, 10.0**log_w, beta_b, beta_l)), 10.0)
+        perf = timed(lambda: measure(plant, loop_shaping(plant, 10.0**log_w, beta_b, beta_l)), 10.0)
     except ControlAgentError as exc:
         assert str(exc)
         return
@@ -243,7 +243,7 @@ def no_secret_anywhere(*places: Path, texts: tuple[str, ...] = ()) -> None:
 @pytest.mark.parametrize("workers", ["1", "2"])
 def test_eval_run_ctrl_c_exits_130_and_resumes(workers: str, tmp_path: Path) -> None:
     out = tmp_path / "run"
-    command = [sys.executable, "-m", "controlagent.cli", "eval", "run", "--method", "expert", "--out", str(out),
+    command = [sys.executable, "-m", "controlagent.cli.app", "eval", "run", "--method", "expert", "--out", str(out),
                "--quiet", "--workers", workers]
     process = subprocess.Popen(command, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=ROOT,
                                start_new_session=True)
@@ -365,7 +365,7 @@ def test_run_directory_never_writes_through_a_symlink(tmp_path: Path) -> None:
 # ----------------------------------------------------------------------------- 5. model integrity
 
 def test_tampered_model_with_restored_size_and_mtime_is_refused(isolated_home: Path) -> None:
-    from controlagent import file_checks, models
+    from controlagent.catalog import file_checks, models
 
     file = write_gguf(isolated_home / "mine.gguf")
     clean(runner.invoke(app, ["models", "add", "mine", str(file)]), (0,))
@@ -387,7 +387,7 @@ def test_tampered_model_with_restored_size_and_mtime_is_refused(isolated_home: P
 
 
 def test_model_given_by_path_is_hashed(isolated_home: Path) -> None:
-    from controlagent import models
+    from controlagent.catalog import models
 
     file = isolated_home / "loose.gguf"
     file.write_bytes(b"GGUF" + os.urandom(1020))
@@ -472,7 +472,7 @@ def test_cache_entry_that_is_a_symlink_out_of_the_cache_is_never_deleted(isolate
 def test_any_registry_file_name_stays_inside_the_cache(parts: list[str]) -> None:
     import tempfile
 
-    from controlagent import models
+    from controlagent.catalog import models
 
     file = "/".join(parts)
     with tempfile.TemporaryDirectory() as root, pytest.MonkeyPatch.context() as mp:
@@ -504,8 +504,8 @@ def smollm2_or_skip() -> Path:
 
 
 def test_gguf_header_reader_says_what_the_shipped_files_are() -> None:
-    from controlagent.gguf_header import describe
-    from controlagent.models import load_registry, locate
+    from controlagent.catalog.gguf_header import describe
+    from controlagent.catalog.models import load_registry, locate
 
     assert describe(smollm2_or_skip()) == ("model", "llama")
     adapter = locate(load_registry().get("controlagent-smollm2-135m"))
@@ -518,7 +518,7 @@ def test_gguf_header_reader_refuses_any_corrupt_header_cleanly(tail: bytes) -> N
     import struct
     import tempfile
 
-    from controlagent.gguf_header import GGUFError, describe
+    from controlagent.catalog.gguf_header import GGUFError, describe
 
     with tempfile.TemporaryDirectory() as root:
         path = Path(root) / "x.gguf"
@@ -532,7 +532,7 @@ def test_gguf_header_reader_refuses_any_corrupt_header_cleanly(tail: bytes) -> N
 
 def test_full_model_as_adapter_is_an_error_line_not_a_crash(isolated_home: Path) -> None:
     full = smollm2_or_skip()
-    command = [sys.executable, "-m", "controlagent.cli", "design", "1/(s+1)", "--pm", "45", "--ts", "0.1:10",
+    command = [sys.executable, "-m", "controlagent.cli.app", "design", "1/(s+1)", "--pm", "45", "--ts", "0.1:10",
                "--adapter", str(full), "--max-iter", "1", "--out", str(isolated_home / "d")]
     env = {**os.environ, "CONTROLAGENT_HOME": str(isolated_home / "home"),
            "CONTROLAGENT_CACHE": str(isolated_home / "cache")}
@@ -568,7 +568,7 @@ def test_adapter_scale_is_bounded_in_the_config(isolated_home: Path, scale: str,
 
 
 def test_adapter_scale_is_bounded_in_the_api() -> None:
-    from controlagent.config import ConfigError
+    from controlagent.catalog.config import ConfigError
     from controlagent.llm.llamacpp import LlamaCppBackend
 
     for scale in (1e6, math.inf, math.nan, -0.5, True):
@@ -627,7 +627,7 @@ def test_url_credentials_and_secret_queries_are_never_stored(http_env: Path, tmp
        name=st.sampled_from(["api_key", "key", "token", "access_token", "secret", "password", "sig", "X-Amz-Signature",
                              "apiKey", "client-secret"]))
 def test_redacted_urls_hold_no_credentials(user: str, secret: str, name: str) -> None:
-    from controlagent.redact import redact_url, redact_urls
+    from controlagent.catalog.redact import redact_url, redact_urls
 
     url = f"https://{user}:{secret}@example.com:8443/v1?a=1&{name}={secret}#f"
     for text in (redact_url(url), redact_urls(f"--base-url={url} --other x")):
@@ -768,7 +768,7 @@ def test_negative_max_steps_is_refused(tmp_path: Path) -> None:
 
 def cli(*args: str, env: dict[str, str] | None = None, stdout: Any = subprocess.PIPE,
         timeout: float = 60) -> subprocess.CompletedProcess[str]:
-    return subprocess.run([sys.executable, "-m", "controlagent.cli", *args], stdout=stdout, stderr=subprocess.PIPE,
+    return subprocess.run([sys.executable, "-m", "controlagent.cli.app", *args], stdout=stdout, stderr=subprocess.PIPE,
                           text=True, cwd=ROOT, env={**os.environ, **(env or {})}, timeout=timeout)
 
 
@@ -839,8 +839,8 @@ def test_empty_types_are_refused(tmp_path: Path, types: str) -> None:
 @given(st.from_regex(r"\A[0-9]{1,2}_[0-9]{1,2}(\.[0-9])?\Z"), st.booleans())
 def test_underscored_numbers_are_not_numbers(number: str, first: bool) -> None:
     from controlagent.errors import RequirementsError
-    from controlagent.plant import PlantError
-    from controlagent.requirements import parse_ts_window
+    from controlagent.control.plant import PlantError
+    from controlagent.control.requirements import parse_ts_window
 
     with pytest.raises(RequirementsError):
         parse_ts_window(f"{number}:30" if first else f"0.1:{number}")
@@ -859,7 +859,7 @@ def test_sigterm_ends_a_run_with_the_documented_status(tmp_path: Path) -> None:
     table = reference[reference.index("## Limits, errors and exit codes"):reference.index("Untrusted input is bounded")]
     assert "| 143 |" in table and "SIGTERM" in table
     out = tmp_path / "run"
-    process = subprocess.Popen([sys.executable, "-m", "controlagent.cli", "eval", "run", "--method", "expert",
+    process = subprocess.Popen([sys.executable, "-m", "controlagent.cli.app", "eval", "run", "--method", "expert",
                                 "--out", str(out), "--quiet"], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
                                text=True, cwd=ROOT)
     deadline = time.monotonic() + 60

@@ -15,7 +15,7 @@ from pathlib import Path
 import pytest
 from typer.testing import CliRunner
 
-from controlagent.cli import app
+from controlagent.cli.app import app
 
 runner = CliRunner()
 

@@ -4,11 +4,11 @@ import math
 
 import pytest
 
-from controlagent.analysis import evaluate
+from controlagent.control.evaluator import measure
 from controlagent.errors import RequirementsError
-from controlagent.loopshape import loop_shaping
-from controlagent.plant import parse_plant
-from controlagent.requirements import Requirements, assess, normalised_errors, parse_ts_window
+from controlagent.control.loopshape import loop_shaping
+from controlagent.control.plant import parse_plant
+from controlagent.control.requirements import Requirements, assess, normalised_errors, parse_ts_window
 
 DEMO = parse_plant("19.95/(s+0.3897)")
 
@@ -37,7 +37,7 @@ def test_ts_window_parsing():
 
 def test_demo_design_passes_everything():
     req = Requirements(71.54, 0.005, 3.726, 1e-4, gain_margin_min=6, overshoot_max=10)
-    result = assess(evaluate(DEMO, loop_shaping(DEMO, 3.0, 3.16)), req)
+    result = assess(measure(DEMO, loop_shaping(DEMO, 3.0, 3.16)), req)
     assert result.success and result.failed == [] and result.feedback() == ""
     assert set(result.verdicts) == {"stability", "phase_margin", "settling_time", "steadystate_error",
                                     "gain_margin", "overshoot"}
@@ -45,7 +45,7 @@ def test_demo_design_passes_everything():
 
 def test_too_slow_design_feedback_names_the_failure():
     req = Requirements(45, 0.005, 0.5, 1e-4)
-    perf = evaluate(DEMO, loop_shaping(DEMO, 1.0, 3.16))
+    perf = measure(DEMO, loop_shaping(DEMO, 1.0, 3.16))
     result = assess(perf, req)
     assert not result.success and result.failed == ["settling_time"]
     assert "longer than the allowed 0.5 s" in result.feedback()
@@ -56,7 +56,7 @@ def test_too_slow_design_feedback_names_the_failure():
 
 def test_too_fast_and_short_margin_feedback():
     req = Requirements(89.0, 2.0, 5.0)
-    perf = evaluate(DEMO, loop_shaping(DEMO, 20.0, 1.0))
+    perf = measure(DEMO, loop_shaping(DEMO, 20.0, 1.0))
     result = assess(perf, req)
     assert set(result.failed) == {"settling_time", "phase_margin"}
     text = result.feedback()
@@ -69,7 +69,7 @@ def test_too_fast_and_short_margin_feedback():
 
 def test_unstable_design_fails_stability_and_settling():
     g = parse_plant("3/(s-2)")
-    perf = evaluate(g, loop_shaping(g, 0.5, 3.0))
+    perf = measure(g, loop_shaping(g, 0.5, 3.0))
     result = assess(perf, Requirements(45, 0.01, 2, 1e-4))
     assert {"stability", "settling_time", "steadystate_error"} <= set(result.failed)
     assert "unstable" in result.feedback()

@@ -18,13 +18,13 @@ import pytest
 from hypothesis import HealthCheck, assume, given, settings
 from hypothesis import strategies as st
 
-from controlagent import statespace
-from controlagent.analysis import evaluate
-from controlagent.loopshape import Controller
-from controlagent.memory import Attempt, crossover_moves
+from controlagent.control import statespace
+from controlagent.control.evaluator import measure
+from controlagent.control.loopshape import Controller
+from controlagent.agents.memory import Attempt, crossover_moves
 from controlagent.errors import PlantError
-from controlagent.plant import Plant, parse_plant
-from controlagent.requirements import Requirements, assess
+from controlagent.control.plant import Plant, parse_plant
+from controlagent.control.requirements import Requirements, assess
 from reference import expm_step, grid_figures, grid_phase_margin, rk4_step
 
 FAST = settings(max_examples=6, deadline=None, suppress_health_check=list(HealthCheck))
@@ -72,7 +72,7 @@ def reference_delayed(plant: Plant, k: Controller, t_end: float) -> tuple[np.nda
 # --------------------------------------------------------------------------- the issue's loops
 
 def test_delayed_lag_chain_settles_where_the_exact_response_does():
-    perf = evaluate(parse_plant("exp(-s)/(s+1)^3"), Controller.from_coeffs([0.2219, 0.253053], [1, 0]))
+    perf = measure(parse_plant("exp(-s)/(s+1)^3"), Controller.from_coeffs([0.2219, 0.253053], [1, 0]))
     assert perf.stable and perf.unmeasured is None
     assert perf.settling_time == pytest.approx(24.55, rel=3e-3)
     assert perf.phase_margin == pytest.approx(47.99, abs=0.05)
@@ -82,14 +82,14 @@ def test_triple_closed_loop_pole_has_its_closed_form_settling_time():
     """The closed loop is exactly 1/(s+1)^3: y = 1 - e^-t (1 + t + t^2/2)."""
     from scipy.optimize import brentq
 
-    perf = evaluate(parse_plant("1/(s*(s^2+3*s+3))"), Controller.from_coeffs([1], [1]))
+    perf = measure(parse_plant("1/(s*(s^2+3*s+3))"), Controller.from_coeffs([1], [1]))
     exact = brentq(lambda t: math.exp(-t) * (1 + t + t * t / 2) - 0.02, 3, 20)
     assert perf.settling_time == pytest.approx(exact, rel=1e-9) and perf.overshoot == pytest.approx(0, abs=1e-9)
 
 
 def test_every_crossover_inside_a_lightly_damped_resonance_is_seen():
     g = parse_plant("100/((s+1)*(s^2+0.04*s+100))")
-    perf = evaluate(g, Controller.from_coeffs([0.0001, 0.83], [1, 0]))
+    perf = measure(g, Controller.from_coeffs([0.0001, 0.83], [1, 0]))
     assert len(perf.gain_crossovers) == 3
     num, den = np.convolve(g.num, [0.0001, 0.83]), np.convolve(g.den, [1, 0])
     assert perf.phase_margin == pytest.approx(grid_phase_margin(num, den, 0.0, 1e-3, 1e3), abs=0.1)
@@ -98,7 +98,7 @@ def test_every_crossover_inside_a_lightly_damped_resonance_is_seen():
 
 def test_a_crossover_far_below_the_plant_is_found():
     g = Plant.from_coeffs([1e3], [1, 1e3])
-    perf = evaluate(g, Controller.from_coeffs([1e-4], [1, 0]))
+    perf = measure(g, Controller.from_coeffs([1e-4], [1, 0]))
     assert perf.gain_crossover == pytest.approx(1e-4, rel=1e-6)
     assert perf.phase_margin == pytest.approx(90.0, abs=0.01)
 
@@ -117,7 +117,7 @@ def test_repeated_and_clustered_closed_loop_poles(n, spread, where):
     d0 = den[-1]
     plant_den = den.copy()
     plant_den[-1] = 0.0
-    perf = evaluate(Plant.from_coeffs([d0], list(plant_den)), Controller.from_coeffs([1], [1]))
+    perf = measure(Plant.from_coeffs([d0], list(plant_den)), Controller.from_coeffs([1], [1]))
     assert perf.stable and perf.settling_time is not None
     horizon = (n + 12) / a * 2.5
     t, y = expm_step(np.array([d0]), den, horizon, 20_001)
@@ -127,10 +127,10 @@ def test_repeated_and_clustered_closed_loop_poles(n, spread, where):
 def test_one_ulp_in_a_coefficient_does_not_flip_the_figures():
     g = parse_plant("exp(-0.5*s)/(s+1)^4")
     k0 = Controller.from_coeffs([0.25, 0.12], [1, 0])
-    base = evaluate(g, k0)
+    base = measure(g, k0)
     for bump in (1 + 2.2e-16, 1 - 2.2e-16):
         k = Controller.from_coeffs([0.25 * bump, 0.12], [1, 0])
-        other = evaluate(g, k)
+        other = measure(g, k)
         assert other.stable == base.stable
         assert other.settling_time == pytest.approx(base.settling_time, rel=1e-6)
 
@@ -144,7 +144,7 @@ def test_delayed_lag_chains_match_rk4(n, log_ratio, log_scale):
     scale = 10.0 ** log_scale
     plant = lag_chain([scale] * n, scale * 10.0 ** log_ratio)
     k = simc_pi([scale] * n, plant.delay)
-    perf = evaluate(plant, k)
+    perf = measure(plant, k)
     assume(perf.stable)
     assert perf.settling_time is not None, perf.notes
     t, y = reference_delayed(plant, k, 2.5 * perf.settling_time)
@@ -158,7 +158,7 @@ def test_spread_lags_with_any_delay_match_rk4(log_lags, log_delay):
     lags = [10.0 ** v for v in log_lags]
     plant = lag_chain(lags, 10.0 ** log_delay)
     k = simc_pi(lags, plant.delay)
-    perf = evaluate(plant, k)
+    perf = measure(plant, k)
     assume(perf.stable)
     assert perf.settling_time is not None, perf.notes
     t, y = reference_delayed(plant, k, 2.5 * perf.settling_time)
@@ -169,7 +169,7 @@ def test_small_delay_against_a_slow_loop_is_measured():
     """A delay of 1e-3 s against a loop that settles in about 10 s (1e4 delays)."""
     plant = lag_chain([1.0, 0.5], 1e-3)
     k = Controller.from_coeffs([0.4, 0.4], [1, 0])
-    perf = evaluate(plant, k)
+    perf = measure(plant, k)
     assert perf.stable and perf.unmeasured is None and perf.settling_time > 5
     t, y = rk4_step(plant.num, plant.den, k.num, k.den, plant.delay, 2 * perf.settling_time, 1e-3)
     agree(perf.settling_time, perf.overshoot, t, y, 1.0)
@@ -178,7 +178,7 @@ def test_small_delay_against_a_slow_loop_is_measured():
 def test_fast_plant_pole_beside_a_delay():
     plant = lag_chain([1.0, 0.01], 0.3)
     k = simc_pi([1.0, 0.01], 0.3)
-    perf = evaluate(plant, k)
+    perf = measure(plant, k)
     assert perf.stable and perf.unmeasured is None
     t, y = reference_delayed(plant, k, 2.5 * perf.settling_time)
     agree(perf.settling_time, perf.overshoot, t, y, 1.0)
@@ -194,7 +194,7 @@ def test_double_integrator_with_delay_and_lead_matches_rk4(wc_tau, log_delay):
     z, p = wc / math.sqrt(10), wc * math.sqrt(10)
     k = Controller.from_coeffs([wc * wc * math.sqrt(10), wc * wc * math.sqrt(10) * z], [1, p])
     plant = Plant.from_coeffs([1.0], [1, 0, 0], tau)
-    perf = evaluate(plant, k)
+    perf = measure(plant, k)
     assume(perf.stable)
     t, y = reference_delayed(plant, k, 2.5 * perf.settling_time)
     agree(perf.settling_time, perf.overshoot, t, y, 1.0)
@@ -207,7 +207,7 @@ def test_lightly_damped_resonance_matches_references(log_zeta, w_ratio, gain):
     zeta, wn = 10.0 ** log_zeta, w_ratio
     plant = Plant.from_coeffs([wn * wn], list(np.convolve([1, 1], [1, 2 * zeta * wn, wn * wn])))
     k = Controller.from_coeffs([gain * 0.2 * zeta], [1, 0])
-    perf = evaluate(plant, k)
+    perf = measure(plant, k)
     num, den = np.convolve(plant.num, k.num), np.convolve(plant.den, k.den)
     pm = grid_phase_margin(num, den, 0.0, 1e-6, 1e3, points=600_000)
     assert perf.phase_margin == pytest.approx(pm, abs=0.1) or (math.isinf(pm) and math.isinf(perf.phase_margin))
@@ -224,9 +224,9 @@ def test_figures_scale_with_time(log_scale):
     """A few microseconds (the coefficient limits) to the longest delay allowed (1000 s): the same loop on another time
     scale has the same figures, scaled."""
     a = 10.0 ** log_scale
-    base = evaluate(parse_plant("exp(-0.4*s)/((s+1)*(0.3*s+1))"), Controller.from_coeffs([0.6, 0.5], [1, 0]))
+    base = measure(parse_plant("exp(-0.4*s)/((s+1)*(0.3*s+1))"), Controller.from_coeffs([0.6, 0.5], [1, 0]))
     plant = Plant.from_coeffs([1.0 / (0.3 * a * a)], list(np.array([0.3 * a * a, 1.3 * a, 1.0]) / (0.3 * a * a)), 0.4 * a)
-    perf = evaluate(plant, Controller.from_coeffs([0.6, 0.5 / a], [1, 0]))
+    perf = measure(plant, Controller.from_coeffs([0.6, 0.5 / a], [1, 0]))
     assert perf.settling_time == pytest.approx(base.settling_time * a, rel=1e-4)
     assert perf.overshoot == pytest.approx(base.overshoot, abs=1e-3)
     assert perf.phase_margin == pytest.approx(base.phase_margin, abs=1e-6)
@@ -237,7 +237,7 @@ def test_figures_scale_with_time(log_scale):
 def test_a_run_out_of_steps_is_unknown_not_never_settles(monkeypatch):
     monkeypatch.setattr(statespace, "MAX_STEPS", 40)
     plant = lag_chain([1.0, 0.5], 1e-3)
-    perf = evaluate(plant, Controller.from_coeffs([0.4, 0.4], [1, 0]))
+    perf = measure(plant, Controller.from_coeffs([0.4, 0.4], [1, 0]))
     assert perf.stable and perf.settling_time is None and "could not be measured" in perf.unmeasured
     verdict = assess(perf, Requirements(30, 1, 20)).verdicts["settling_time"]
     assert not verdict.ok and "unknown" in verdict.message and "never settles" not in verdict.message

@@ -13,12 +13,12 @@ from controlagent.agents.loop import Answer, LoopOptions, build_messages, poles_
 from controlagent.agents.proposers import RuleProposer
 from controlagent.agents.rules import hand_rule, stepwise
 from controlagent.agents.specs import AGENTS
-from controlagent.analysis import evaluate
+from controlagent.control.evaluator import measure
 from controlagent.errors import ControlAgentError
-from controlagent.loopshape import loop_shaping
-from controlagent.memory import Attempt, DesignMemory, crossover_order, paper_attempt
-from controlagent.plant import Plant, parse_plant
-from controlagent.requirements import Requirements, assess
+from controlagent.control.loopshape import loop_shaping
+from controlagent.agents.memory import Attempt, DesignMemory, crossover_order, paper_attempt
+from controlagent.control.plant import Plant, parse_plant
+from controlagent.control.requirements import Requirements, assess
 from controleval.methods import RunConfig
 from controleval.runner import load_task_set, read_manifest, read_results, run
 
@@ -69,7 +69,7 @@ def test_assisted_prompt_still_carries_the_table() -> None:
 
 def test_the_crossover_order_puts_a_bracket_side_by_side() -> None:
     plant, req = parse_plant("5/(s+2)"), Requirements(60, 1.0, 1.2)
-    perf = {w: evaluate(plant, loop_shaping(plant, w, 3.0)) for w in (1.0, 16.0, 2.0, 8.0)}
+    perf = {w: measure(plant, loop_shaping(plant, w, 3.0)) for w in (1.0, 16.0, 2.0, 8.0)}
     tried = [Attempt([w, 3.0], p, assess(p, req)) for w, p in perf.items()]
     assert crossover_order(tried, req) == "By omega_L: 1 slow, 2 slow, 8 fast, 16 fast"
     broken = [Attempt([0.0, 3.0], error="omega_L = 0 is below its bound"), *tried[:1]]
@@ -127,7 +127,7 @@ def test_stepwise_buys_phase_above_an_unstable_pole_once_the_pi_shape_is_spent()
     assert result.success and "keep" not in designs
     assert any(d.startswith("PM short: beta_b 2*48 = 96") for d in designs)
     assert result.attempts[-1].parameter[1] <= AGENTS[result.agent].knobs[1].high
-    shape_spent = stepwise(result.agent, plant, req, [Attempt([240.0, 96.0], evaluate(plant, loop_shaping(plant, 240.0, 96.0)))])
+    shape_spent = stepwise(result.agent, plant, req, [Attempt([240.0, 96.0], measure(plant, loop_shaping(plant, 240.0, 96.0)))])
     assert shape_spent.design == "PM short: 2*240 = 480" and shape_spent.parameter == [480.0, 96.0]
     around_stable = run_design(HIGHER, REQ, Scripted(), options=LoopOptions(protocol="paper", compact=True))
     assert not any(a.design.startswith("PM short: 2*") for a in around_stable.attempts)  # never raised for phase

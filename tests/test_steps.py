@@ -9,9 +9,9 @@ from hypothesis import given, settings, strategies as st
 from controlagent.agents.loop import Answer, DesignContext, LoopOptions, rejection, run_design
 from controlagent.agents.rules import STEP_CONSTANTS, STEP_WORDS, stepwise
 from controlagent.agents.specs import AGENTS
-from controlagent.plant import parse_plant
-from controlagent.requirements import Requirements
-from controlagent.steps import claimed, mismatches, step_defects, ungrounded, wrong_way
+from controlagent.control.plant import parse_plant
+from controlagent.control.requirements import Requirements
+from controlagent.checks.claims import claimed, mismatches, step_defects, ungrounded, wrong_way
 from controleval.engineering import training_tasks
 from controleval.generate import generate
 

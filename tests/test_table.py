@@ -11,13 +11,13 @@ from controlagent.agents.loop import DesignContext, LoopOptions, build_messages,
 from controlagent.agents.proposers import RuleProposer
 from controlagent.agents.specs import AGENTS
 from controlagent.agents.table import design_table, label, render_table
-from controlagent.analysis import evaluate
+from controlagent.control.evaluator import measure
 from controlagent.errors import ControlAgentError
-from controlagent.loopshape import loop_shaping
-from controlagent.memory import Attempt, DesignMemory, brief_attempt
-from controlagent.plant import parse_plant
-from controlagent.requirements import Requirements, assess
-from controlagent.trace import TraceWriter, read_trace
+from controlagent.control.loopshape import loop_shaping
+from controlagent.agents.memory import Attempt, DesignMemory, brief_attempt
+from controlagent.control.plant import parse_plant
+from controlagent.control.requirements import Requirements, assess
+from controlagent.outputs.trace_file import TraceWriter, read_trace
 from controleval.tasks import TASK_TYPES, load_tasks
 
 DEMO = parse_plant("19.95/(s+0.3897)")
@@ -26,7 +26,7 @@ REQ = Requirements(71.54, 0.005, 3.726, 1e-4)
 
 def _attempt(plant, req, agent, knobs):
     c = loop_shaping(plant, *knobs)
-    perf = evaluate(plant, c)
+    perf = measure(plant, c)
     return Attempt(list(knobs), perf, assess(perf, req), c)
 
 
@@ -95,19 +95,19 @@ def test_compact_memory_and_feedback_lines() -> None:
     ts = slow.performance.settling_time
     assert f"#1 [0.5, 1.3] PM {slow.performance.phase_margin:.4g} deg, Ts {ts:.4g} s" in text
     assert f"Last design: Ts {ts:.4g} s > 3.726 s, too slow" in text
-    unstable = Attempt([1.0, 2.0], evaluate(parse_plant("1/(s-1)"), loop_shaping(parse_plant("1/(s-1)"), 0.1, 3.0)))
+    unstable = Attempt([1.0, 2.0], measure(parse_plant("1/(s-1)"), loop_shaping(parse_plant("1/(s-1)"), 0.1, 3.0)))
     assert brief_attempt(2, unstable) == "#2 [1, 2] unstable"
     assert brief_attempt(3, Attempt([], error="bad JSON")) == "#3 [] rejected: bad JSON"
 
 
 def test_assessment_brief_names_each_failure() -> None:
     req = Requirements(60, 5.0, 10.0, 1e-4, gain_margin_min=40, overshoot_max=1e-6)
-    perf = evaluate(DEMO, loop_shaping(DEMO, 40.0, 0.1))
+    perf = measure(DEMO, loop_shaping(DEMO, 40.0, 0.1))
     text = assess(perf, req).brief()
     assert f"Ts {perf.settling_time:.4g} s < 5 s, too fast" in text
     assert f"PM {perf.phase_margin:.4g} short of >= 60 deg" in text
     assert "overshoot 84.59 over <= 1e-06%" in text and "GM" not in text  # an infinite GM meets 40 dB
-    assert assess(evaluate(DEMO, loop_shaping(DEMO, 3.0, 3.16)), REQ).brief() == ""
+    assert assess(measure(DEMO, loop_shaping(DEMO, 3.0, 3.16)), REQ).brief() == ""
 
 
 def test_expert_names_its_row_and_perturbed_starts_are_marked(tmp_path) -> None:

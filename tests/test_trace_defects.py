@@ -15,7 +15,7 @@ from pathlib import Path
 import pytest
 from typer.testing import CliRunner
 
-from controlagent.cli import app
+from controlagent.cli.app import app
 from controlagent.finetune.data import run_teacher, trajectory_from_trace
 from controlagent.finetune.traces import TraceDefect, read_records
 
@@ -157,7 +157,7 @@ def test_data_into_a_dangling_link_is_refused_with_a_sentence(teacher_run: Path,
 
 def test_a_coefficient_answer_is_confirmed_by_the_controller_the_loop_read_from_it() -> None:
     from controlagent.finetune.traces import unconfirmed
-    from controlagent.loopshape import Controller
+    from controlagent.control.loopshape import Controller
 
     measured = Controller.from_coeffs([0.0, 2.0, 1.0], [1.0, 0.0]).to_dict()  # the loop trims the leading zero
     record = {"kind": "iteration", "agent": 1, "parameter": [], "controller": measured,

@@ -7,10 +7,10 @@ from pathlib import Path
 
 import pytest
 
-from controlagent.analysis import evaluate
-from controlagent.loopshape import loop_shaping
-from controlagent.plant import parse_plant
-from controlagent.requirements import assess
+from controlagent.control.evaluator import measure
+from controlagent.control.loopshape import loop_shaping
+from controlagent.control.plant import parse_plant
+from controlagent.control.requirements import assess
 from controleval import simc
 from controleval.tasks import dumps_tasks, task_key
 from controleval.tuning import FAMILIES, PER_FAMILY, PM_MIN, build_tasks, generate, load_suite, training_tasks
@@ -59,7 +59,7 @@ def test_half_rule_integrators_and_inverse_response() -> None:
 def test_design_is_a_family_design_meeting_the_margin() -> None:
     plant = parse_plant("exp(-0.2s)/((5s+1)(s+1))")
     d = simc.design(plant, 45)
-    perf = evaluate(plant, loop_shaping(plant, *d.knobs))
+    perf = measure(plant, loop_shaping(plant, *d.knobs))
     assert perf.stable and perf.phase_margin >= 45 and perf.settling_time == pytest.approx(d.performance.settling_time)
     assert d.tuning.tau_c >= d.tuning.model.theta  # detuned, never sped up
 
@@ -70,7 +70,7 @@ def test_shipped_set_covers_every_family_and_each_witness_meets_its_task() -> No
     for tasks in suite.values():
         for t in tasks:
             assert t.requirements.phase_margin_min == PM_MIN
-            perf = evaluate(t.plant, loop_shaping(t.plant, *t.witness))
+            perf = measure(t.plant, loop_shaping(t.plant, *t.witness))
             assert assess(perf, t.requirements).success, t.metadata
             assert perf.settling_time >= t.requirements.settling_time_max / 1.5 * 0.99  # the window ends at 1.5 Ts
     assert all(t.plant.delay == 0 for t in suite["lag_chain"])
@@ -116,7 +116,7 @@ def test_shipped_set_is_what_build_tasks_writes() -> None:
 def test_eval_run_tuning_with_simc_end_to_end(tmp_path: Path) -> None:
     from typer.testing import CliRunner
 
-    from controlagent.cli import app
+    from controlagent.cli.app import app
 
     out = tmp_path / "run"
     res = CliRunner().invoke(app, ["eval", "run", "--tasks", "tuning", "--method", "simc", "--limit", "1",

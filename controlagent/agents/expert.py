@@ -44,9 +44,9 @@ from controlagent.agents.narration import MAX_DESIGN_CHARS, clip_text, first_tex
 from controlagent.agents.phase_geometry import (PM_PAD, Facts, Range, feasible_range, is_lead_first, off_axis, plant_facts,
                                                 shape_at, shape_knobs)
 from controlagent.agents.specs import check_agent
-from controlagent.memory import Attempt
-from controlagent.plant import Plant
-from controlagent.requirements import Requirements
+from controlagent.agents.memory import Attempt
+from controlagent.control.plant import Plant
+from controlagent.control.requirements import Requirements
 
 __all__ = ["MAX_DESIGN_CHARS", "Attempt", "Candidate", "Proposal", "candidates", "propose"]
 

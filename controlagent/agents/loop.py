@@ -15,23 +15,24 @@ import time
 from dataclasses import dataclass, field
 from typing import Any, Callable, Protocol, Sequence
 
-from controlagent._blas import single_thread_blas
+from controlagent.control._blas import single_thread_blas
 from controlagent.agents import stall, templates
 from controlagent.agents.rules import STEP_CONSTANTS, STEP_WORDS
 from controlagent.agents.specs import AGENTS, AgentSpec
 from controlagent.agents.table import Candidate, design_table, render_table
 from controlagent import protocols
-from controlagent.analysis import evaluate
-from controlagent.arithmetic import slips
-from controlagent.brackets import false_brackets
+from controlagent.control.evaluator import measure
+from controlagent.checks.arithmetic import slips
+from controlagent.checks.brackets import false_brackets
 from controlagent.errors import ControlAgentError
-from controlagent.loopshape import Controller, loop_shaping
-from controlagent.memory import Attempt, DesignMemory, best_attempt, crossover_moves, number, round_to
-from controlagent.plant import Plant
+from controlagent.control.loopshape import Controller, loop_shaping
+from controlagent.agents.memory import Attempt, DesignMemory, best_attempt, crossover_moves, number, round_to
+from controlagent.control.plant import Plant
 from controlagent.protocols import check_protocol
-from controlagent.requirements import Requirements, assess
-from controlagent.steps import step_defects
-from controlagent.trace import TraceWriter
+from controlagent.control.requirements import Requirements, assess
+from controlagent.checks.claims import step_defects
+from controlagent.outputs.trace_file import TraceWriter
+from controlagent.arguments import finite_number
 
 
 @dataclass(frozen=True)
@@ -204,7 +205,7 @@ def knob_values(parsed: Any, spec: AgentSpec) -> list[float] | None:
     """An answer's ``parameter`` as floats, or None unless it holds one finite number per knob."""
     values = parsed.get("parameter") if isinstance(parsed, dict) else None
     if not isinstance(values, list) or len(values) != len(spec.knobs) or not all(
-            isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v) for v in values):
+            finite_number(v) for v in values):
         return None
     return [float(v) for v in values]
 
@@ -234,7 +235,7 @@ def realise(answer: Answer, spec: AgentSpec, plant: Plant, req: Requirements, py
         else:
             values = []
             controller = Controller.from_coeffs(parsed.get("num") or [], parsed.get("den") or [])
-        perf = evaluate(plant, controller)
+        perf = measure(plant, controller)
     except (ControlAgentError, ValueError, TypeError, ArithmeticError) as exc:
         return Attempt(values if python_agent else [], design=design, error=str(exc))
     return Attempt(values, perf, assess(perf, req), controller, design)
@@ -251,9 +252,9 @@ REPEAT_TOLERANCE = 5e-3
 def repeats(parsed: Any, attempts: Sequence[Attempt]) -> int | None:
     """The 1-based memory line whose knobs an answer repeats, or None.
 
-    >>> from controlagent.plant import parse_plant
+    >>> from controlagent.control.plant import parse_plant
     >>> g = parse_plant("5/(s+2)")
-    >>> a = Attempt([4.5, 3.0], evaluate(g, loop_shaping(g, 4.5, 3.0)))
+    >>> a = Attempt([4.5, 3.0], measure(g, loop_shaping(g, 4.5, 3.0)))
     >>> repeats({"parameter": [4.5, 3]}, [Attempt([2.0, 3.0]), a]), repeats({"parameter": [4.8, 3]}, [a])
     (2, None)
     """
@@ -275,18 +276,18 @@ def rejection(parsed: Any, context: DesignContext, steps: bool, prompt: str = ""
     ``{"repeats": line}`` when it repeats a measured design. With ``steps`` (the paper
     protocol, where the model works the knobs out) also, each key only when non-empty:
 
-    * ``slips``: steps written in its ``design`` with a wrong result (:func:`controlagent.arithmetic.slips`);
-    * ``brackets``: a ``between a and b`` the measured designs contradict (:func:`controlagent.brackets.false_brackets`);
+    * ``slips``: steps written in its ``design`` with a wrong result (:func:`controlagent.checks.arithmetic.slips`);
+    * ``brackets``: a ``between a and b`` the measured designs contradict (:func:`controlagent.checks.brackets.false_brackets`);
     * ``bounds``: knobs outside their bounds, which Python could not measure;
-    * for a ``design`` written in the teacher's steps only (:func:`controlagent.steps.in_steps`),
+    * for a ``design`` written in the teacher's steps only (:func:`controlagent.checks.claims.in_steps`),
       ``mismatches``: knobs other than the steps give, an unnamed one other than the last
-      measured design's (:func:`controlagent.steps.mismatches`), and ``ungrounded``: operands
+      measured design's (:func:`controlagent.checks.claims.mismatches`), and ``ungrounded``: operands
       that are not numbers of ``prompt`` (the user message), results written before them or
-      constants of the steps (:func:`controlagent.steps.ungrounded`; only with a ``prompt``),
+      constants of the steps (:func:`controlagent.checks.claims.ungrounded`; only with a ``prompt``),
       and ``wrong_way``: a crossover moved against the last measured design's verdict
-      (:func:`controlagent.steps.wrong_way`).
+      (:func:`controlagent.checks.claims.wrong_way`).
 
-    >>> from controlagent.plant import parse_plant
+    >>> from controlagent.control.plant import parse_plant
     >>> g = parse_plant("5/(s+2)")
     >>> context = DesignContext(AGENTS[1], g, Requirements(60, 0.5, 3.0), ())
     >>> rejection({"design": "slow: 2*0.4 = 0.9", "parameter": [0.9, 300]}, context, True)
@@ -320,7 +321,7 @@ def resample_options(options: LoopOptions, n: int) -> LoopOptions:
 
 def trace_iteration(trace: TraceWriter, task: str | None, agent: int, proposer: Proposer, k: int,
                     messages: list[dict[str, str]], answer: Answer, attempt: Attempt) -> None:
-    """Write one ``iteration`` record (schema in :mod:`controlagent.trace`)."""
+    """Write one ``iteration`` record (schema in :mod:`controlagent.outputs.trace_file`)."""
     trace.write("iteration", task=task, agent=agent, backend=proposer.backend, model=proposer.model,
                 adapter=proposer.adapter, iteration=k, messages=messages, raw_answer=answer.text,
                 parsed=answer.parsed if isinstance(answer.parsed, (dict, list)) else None,

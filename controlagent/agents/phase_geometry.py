@@ -16,9 +16,9 @@ from typing import Sequence
 import numpy as np
 
 from controlagent.agents.specs import BETA_B, BETA_L, LEAD_AGENTS, OMEGA_L
-from controlagent.analysis import Performance
-from controlagent.plant import Plant
-from controlagent.requirements import Requirements
+from controlagent.control.evaluator import Performance
+from controlagent.control.plant import Plant
+from controlagent.control.requirements import Requirements
 
 OMEGA_MAX = OMEGA_L.high  # the knobs' upper bounds (the loop refuses anything past them)
 BETA_B_MAX = BETA_B.high

@@ -23,7 +23,7 @@ from typing import Any
 
 from controlagent.agents.loop import Answer, DesignContext, LoopOptions
 from controlagent.agents.specs import OMEGA_L
-from controlagent.config import ConfigError, load_config
+from controlagent.catalog.config import ConfigError, load_config
 from controlagent.llm.factory import (BUILTIN, BackendInfo, available_backends, backend_info, backend_target, make_backend,
                                       registered)
 from controlagent.protocols import NAMES, check_protocol
@@ -179,7 +179,7 @@ def check_kind_protocol(kind: ProposerKind, protocol: str) -> None:
     >>> check_kind_protocol(PROPOSERS["hand-rule"], "assisted")
     Traceback (most recent call last):
     ...
-    controlagent.config.ConfigError: backend 'hand-rule' runs only in the paper protocol, not in 'assisted'
+    controlagent.catalog.config.ConfigError: backend 'hand-rule' runs only in the paper protocol, not in 'assisted'
     """
     if protocol not in kind.protocols:
         runs = " and ".join(f"the {p} protocol" for p in kind.protocols)
@@ -224,7 +224,7 @@ def make_proposer(backend: str | None = None, *, seed: int = 0, on_load: Callabl
     >>> make_proposer("expert", model="smollm2-135m-instruct")
     Traceback (most recent call last):
     ...
-    controlagent.config.ConfigError: backend 'expert' cannot use --model; drop it
+    controlagent.catalog.config.ConfigError: backend 'expert' cannot use --model; drop it
     """
     kind = proposer_kind(backend)
     given = {k: v for k, v in options.items() if v is not None and not (k == "perturb" and v == 0)}

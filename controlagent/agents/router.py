@@ -11,8 +11,8 @@ from dataclasses import asdict, dataclass
 from typing import Any
 
 from controlagent.agents import templates
-from controlagent.plant import Plant
-from controlagent.requirements import Requirements
+from controlagent.control.plant import Plant
+from controlagent.control.requirements import Requirements
 
 ROUTE_SCHEMA: dict[str, Any] = {
     "type": "object",

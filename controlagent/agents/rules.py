@@ -16,8 +16,8 @@
 Both read only what the paper protocol's prompt shows (the plant, the requirements, the
 measured memory); they are pure functions of it. See ``docs/protocols.md``.
 
->>> from controlagent.plant import parse_plant
->>> from controlagent.requirements import Requirements
+>>> from controlagent.control.plant import parse_plant
+>>> from controlagent.control.requirements import Requirements
 >>> stepwise(1, parse_plant("5/(s+2)"), Requirements(60, 0.5, 3.0), []).design
 'start: 12/3 = 4; beta_b 3'
 >>> hand_rule(1, parse_plant("5/(s+2)"), Requirements(60, 0.5, 3.0), []).parameter
@@ -30,9 +30,9 @@ from typing import Any, Sequence
 
 from controlagent.agents.expert import Proposal
 from controlagent.agents.specs import BETA_B, LEAD_AGENTS, OMEGA_L
-from controlagent.memory import direction, number, round_to
-from controlagent.plant import Plant
-from controlagent.requirements import Requirements
+from controlagent.agents.memory import direction, number, round_to
+from controlagent.control.plant import Plant
+from controlagent.control.requirements import Requirements
 
 __all__ = ["hand_rule", "number", "round_to", "stepwise", "verdict"]
 

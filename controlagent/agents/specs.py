@@ -9,7 +9,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import Any
 
-from controlagent.plant import AGENT_CLASSES
+from controlagent.control.plant import AGENT_CLASSES
 
 
 @dataclass(frozen=True)

@@ -6,7 +6,7 @@ the builtin set, the few misses of the specialist spent nearly half of a run's t
 
 * no stable design has improved on the best one for :data:`PATIENCE` designs in a row
   (a design improves when its settling-time plus phase-margin error, the ranking of
-  :func:`controlagent.memory.best_attempt`, falls by more than :data:`MIN_GAIN`);
+  :func:`controlagent.agents.memory.best_attempt`, falls by more than :data:`MIN_GAIN`);
 * or the last :data:`REFUSED` iterations each had every answer asked again up to the
   limit (the model writes only what the checks refuse) without improving.
 
@@ -18,8 +18,8 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-from controlagent.memory import Attempt
-from controlagent.requirements import Requirements, normalised_errors
+from controlagent.agents.memory import Attempt
+from controlagent.control.requirements import Requirements, normalised_errors
 
 #: Designs in a row without a better stable one after which a loop stops (0: never).
 PATIENCE = 6
@@ -32,11 +32,11 @@ MIN_GAIN = 0.01
 def error_score(attempt: Attempt, req: Requirements) -> float | None:
     """The ranking error of a stable measured design (lower is better), None for any other.
 
-    >>> from controlagent.analysis import evaluate
-    >>> from controlagent.loopshape import loop_shaping
-    >>> from controlagent.plant import parse_plant
+    >>> from controlagent.control.evaluator import measure
+    >>> from controlagent.control.loopshape import loop_shaping
+    >>> from controlagent.control.plant import parse_plant
     >>> g = parse_plant("5/(s+2)")
-    >>> a = Attempt([4.5, 3.0], evaluate(g, loop_shaping(g, 4.5, 3.0)))
+    >>> a = Attempt([4.5, 3.0], measure(g, loop_shaping(g, 4.5, 3.0)))
     >>> error_score(a, Requirements(60, 0.5, 3.0)), error_score(Attempt([]), Requirements(60, 0.5, 3.0))
     (0.0, None)
     """

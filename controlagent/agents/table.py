@@ -8,8 +8,8 @@ row fits the plant and the feedback, or numbers of its own; Python still measure
 whatever it answers. The rules and sizing are the expert engineer's
 (:func:`controlagent.agents.expert.candidates`), so the expert's answer is always a row.
 
->>> from controlagent.plant import parse_plant
->>> from controlagent.requirements import Requirements
+>>> from controlagent.control.plant import parse_plant
+>>> from controlagent.control.requirements import Requirements
 >>> rows, pick = design_table(1, parse_plant("5/(s+2)"), Requirements(60, 0.5, 3.0), [])
 >>> rows[pick].parameter
 [2.407, 1.228]
@@ -22,8 +22,8 @@ from typing import Any, Sequence
 
 from controlagent.agents import templates
 from controlagent.agents.expert import Candidate, candidates
-from controlagent.plant import Plant
-from controlagent.requirements import Requirements
+from controlagent.control.plant import Plant
+from controlagent.control.requirements import Requirements
 
 __all__ = ["Candidate", "design_table", "label", "render_table"]
 

@@ -13,7 +13,7 @@ Importing this package is cheap: llama_cpp is imported only when an in-process
 backend is made.
 """
 
-from controlagent.config import ConfigError
+from controlagent.catalog.config import ConfigError
 from controlagent.llm.base import ChatBackend, ChatDefaults, ChatRequest, ChatResult, Completion, Message, TraceRecord
 from controlagent.llm.errors import BackendError, LLMError, SchemaError
 from controlagent.llm.factory import available_backends, make_backend, register_backend

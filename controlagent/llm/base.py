@@ -16,7 +16,7 @@ from collections.abc import Callable, Mapping, Sequence
 from dataclasses import asdict, dataclass, field
 from typing import Any, TypedDict
 
-from controlagent.limits import MAX_ANSWER_TOKENS
+from controlagent.catalog.limits import MAX_ANSWER_TOKENS
 from controlagent.llm.errors import LLMError
 from controlagent.llm.schema import JsonSchema, check_schema, parse_answer, validate
 

@@ -1,7 +1,7 @@
 """Make a chat backend by name: ``make_backend(backend="llamacpp", model=...)``; the one registry of backends.
 
 Backends are a small plugin registry mapping a name to a constructor that takes an
-:class:`~controlagent.config.LLMConfig` (and a trace sink) and returns a
+:class:`~controlagent.catalog.config.LLMConfig` (and a trace sink) and returns a
 :class:`~controlagent.llm.base.ChatBackend`, with a :class:`BackendInfo` saying which
 options it takes and where it runs. The built-in ones are registered as
 ``"module:function"`` strings so that nothing heavy is imported until a backend is
@@ -29,7 +29,7 @@ from dataclasses import dataclass
 from importlib.metadata import entry_points
 from typing import Any
 
-from controlagent.config import ConfigError, LLMConfig, load_config
+from controlagent.catalog.config import ConfigError, LLMConfig, load_config
 from controlagent.llm.base import ChatBackend, TraceSink
 from controlagent.protocols import DEFAULT, NAMES, PAPER, get as get_protocol
 
@@ -173,13 +173,13 @@ def make_backend(
     backend
         ``llamacpp``, ``openai`` or a registered plugin name.
     model, adapter, base_url, api_key_env
-        See :class:`~controlagent.config.LLMConfig`.
+        See :class:`~controlagent.catalog.config.LLMConfig`.
     config
         The config to start from; None reads the config file.
     trace
         Sink receiving a record of every chat call.
     **options
-        Any other :class:`~controlagent.config.LLMConfig` field (``n_ctx``, ``seed``...).
+        Any other :class:`~controlagent.catalog.config.LLMConfig` field (``n_ctx``, ``seed``...).
     """
     base = config if config is not None else load_config()
     merged = base.with_overrides(
@@ -215,7 +215,7 @@ def protocol_adapter(backend: str | None, model: str | None, adapter: str | None
     """
     if adapter is not None or get_protocol(protocol).adapter_key == DEFAULT.adapter_key:
         return adapter  # the backend loads the default protocol's adapter itself
-    from controlagent.models import chosen_adapter, load_registry
+    from controlagent.catalog.models import chosen_adapter, load_registry
 
     cfg = load_config().with_overrides(backend=backend, model=model)
     if cfg.backend != "llamacpp":

@@ -25,9 +25,9 @@ from controlagent.llm.errors import BackendError, SchemaError
 from controlagent.llm.grammar import schema_to_gbnf
 from controlagent.llm.runtime import free_cores, import_llama_cpp, model_loading
 from controlagent.llm.schema import JsonSchema
-from controlagent.llm.templates import model_template, prompt_tokens, token_text
-from controlagent.config import check_adapter_scale
-from controlagent.models import (
+from controlagent.llm.chat_templates import model_template, prompt_tokens, token_text
+from controlagent.catalog.config import check_adapter_scale
+from controlagent.catalog.models import (
     ModelError,
     Registry,
     ResolvedModel,
@@ -327,7 +327,7 @@ class LlamaCppBackend(ChatBackend):
 
 
 def from_config(config: Any, trace: TraceSink | None = None) -> LlamaCppBackend:
-    """Make a :class:`LlamaCppBackend` from an :class:`~controlagent.config.LLMConfig`."""
+    """Make a :class:`LlamaCppBackend` from an :class:`~controlagent.catalog.config.LLMConfig`."""
     return LlamaCppBackend(
         config.model,
         adapter=config.adapter,

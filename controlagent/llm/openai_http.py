@@ -32,12 +32,12 @@ from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
 
-from controlagent.config import ConfigError
-from controlagent.limits import MAX_ANSWER_CHARS, MAX_REPLY_BYTES, MAX_TOKENS_REPORTED
+from controlagent.catalog.config import ConfigError
+from controlagent.catalog.limits import MAX_ANSWER_CHARS, MAX_REPLY_BYTES, MAX_TOKENS_REPORTED
 from controlagent.llm.base import ChatBackend, ChatDefaults, ChatRequest, Completion, TraceSink
 from controlagent.llm.errors import BackendError
 from controlagent.llm.grammar import schema_to_gbnf
-from controlagent.redact import redact_url
+from controlagent.catalog.redact import redact_url
 
 logger = logging.getLogger("controlagent.llm.http")
 
@@ -484,12 +484,12 @@ def _retry_after(value: str | None) -> float | None:
 
 
 def _safe_url(url: str) -> str:
-    """`url` with its user-info and secret-looking query values masked (:func:`controlagent.redact.redact_url`)."""
+    """`url` with its user-info and secret-looking query values masked (:func:`controlagent.catalog.redact.redact_url`)."""
     return redact_url(url)
 
 
 def from_config(config: Any, trace: TraceSink | None = None) -> OpenAIHttpBackend:
-    """Make an :class:`OpenAIHttpBackend` from an :class:`~controlagent.config.LLMConfig`."""
+    """Make an :class:`OpenAIHttpBackend` from an :class:`~controlagent.catalog.config.LLMConfig`."""
     if not config.base_url:
         raise ConfigError("the openai backend needs a base URL (--base-url or base_url in the config file)")
     return OpenAIHttpBackend(

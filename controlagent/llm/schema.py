@@ -19,11 +19,11 @@ silently unchecked constraint.
 from __future__ import annotations
 
 import json
-import math
 from collections.abc import Mapping
 from typing import Any
 
 from controlagent.llm.errors import SchemaError
+from controlagent.arguments import finite_number
 
 JsonSchema = Mapping[str, Any]
 
@@ -139,7 +139,7 @@ def validate(instance: Any, schema: JsonSchema, path: str = "$") -> list[str]:
         if "enum" in schema and instance not in schema["enum"]:
             errors.append(f"{path}: {instance!r} is not one of {schema['enum']}")
     elif kind in ("number", "integer"):
-        if not _is_number(instance) or (kind == "integer" and not float(instance).is_integer()):
+        if not finite_number(instance) or (kind == "integer" and not float(instance).is_integer()):
             return [f"{path}: expected {'an integer' if kind == 'integer' else 'a number'}, got {_json_type(instance)}"]
         if "minimum" in schema and instance < schema["minimum"]:
             errors.append(f"{path}: {instance} is below the minimum {schema['minimum']}")
@@ -180,10 +180,6 @@ def parse_answer(text: str) -> tuple[Any, str | None]:
 def _reject_constant(name: str) -> Any:
     """Refuse NaN and Infinity, which are not JSON."""
     raise ValueError(f"{name} is not valid JSON")
-
-
-def _is_number(value: Any) -> bool:
-    return isinstance(value, (int, float)) and not isinstance(value, bool) and math.isfinite(value)
 
 
 def _json_type(value: Any) -> str:

@@ -18,7 +18,7 @@ from __future__ import annotations
 import sys
 from pathlib import Path
 
-from controlagent.models import (
+from controlagent.catalog.models import (
     ModelError,
     ResolvedModel,
     check_adapter_file,

@@ -9,9 +9,9 @@ from __future__ import annotations
 
 import html
 import math
-from typing import Any, Sequence
+from typing import Any, ClassVar, Sequence
 
-from controlagent.plant import AGENT_CLASSES
+from controlagent.control.plant import AGENT_CLASSES
 
 
 def short(x: Any, digits: int = 4, unit: str = "") -> str:
@@ -38,7 +38,7 @@ def short(x: Any, digits: int = 4, unit: str = "") -> str:
 
 def tf_short(r: Any, digits: int = 4) -> str:
     """A transfer function as text with ``digits`` significant digits: ``(0.4853s + 0.9513)/(s)``."""
-    from controlagent.rational import poly_to_str
+    from controlagent.control.rational import poly_to_str
 
     text = f"({poly_to_str(r.num, digits=digits)})/({poly_to_str(r.den, digits=digits)})"
     return text + (f"*exp(-{r.delay:.{digits}g}s)" if getattr(r, "delay", 0) else "")
@@ -136,6 +136,21 @@ def _design_parts(d: Any) -> dict[str, Any]:
             "knobs": knobs(d.controller.params) if d.controller is not None else [],
             "verdicts": metric_rows(d.metrics, d.verdicts) if d.metrics is not None else [],
             "iterations": iteration_rows(attempts, names)}
+
+
+class Shown:
+    """A result that shows itself as text, HTML and Markdown through this module's ``<kind>_repr/_html/_markdown``."""
+
+    shown_as: ClassVar[str]
+
+    def __repr__(self) -> str:
+        return str(globals()[f"{self.shown_as}_repr"](self))
+
+    def _repr_html_(self) -> str:
+        return str(globals()[f"{self.shown_as}_html"](self))
+
+    def _repr_markdown_(self) -> str:
+        return str(globals()[f"{self.shown_as}_markdown"](self))
 
 
 def design_html(d: Any) -> str:

@@ -1,8 +1,8 @@
 """The Python computation agent: the truth about a closed loop ``L = G K``.
 
-:func:`evaluate` reports stability, margins, crossovers, and step-response figures.
+:func:`measure` reports stability, margins, crossovers, and step-response figures.
 
-* **Margins** come from the exact frequency response (:mod:`controlagent.margins`). Gain crossovers are the positive
+* **Margins** come from the exact frequency response (:mod:`controlagent.control.margins`). Gain crossovers are the positive
   real roots of ``|N(jw)|^2 - |D(jw)|^2`` (a polynomial, so none is missed near a lightly
   damped resonance; a grid scan cross-checks); phase crossovers of a rational loop are
   the roots of ``Im(N(jw) conj(D(jw)))``. With a delay the phase is ``arg L - w tau``
@@ -13,7 +13,7 @@
   the smallest in magnitude, with its sign. **Gain margin**: the smallest gain increase
   that reaches -1, in dB, at the phase crossover where ``|L| < 1``; ``inf`` when no gain
   increase destabilises. A gain *reduction* margin is reported separately.
-* **Step response** comes from :mod:`controlagent.response`: a state-space realisation
+* **Step response** comes from :mod:`controlagent.control.response`: a state-space realisation
   of plant and controller sampled with matrix exponentials (exact for a rational loop;
   the method of steps with the exact delay otherwise), run until the response is shown
   settled. A Padé model (order ``pade_order``) only supplies the reported closed-loop
@@ -32,15 +32,15 @@ from typing import Any
 
 import numpy as np
 
-from controlagent._blas import single_thread_blas
-from controlagent import response
+from controlagent.control._blas import single_thread_blas
+from controlagent.control import response
 from controlagent.errors import ControlAgentError, EvaluationError
-from controlagent.limits import MAX_PADE_ORDER
-from controlagent.loopshape import Controller
-from controlagent.margins import Loop, margins
-from controlagent.plant import Plant
-from controlagent.rational import lpad, pade, trim
-from controlagent.response import StepResponse
+from controlagent.catalog.limits import MAX_PADE_ORDER
+from controlagent.control.loopshape import Controller
+from controlagent.control.margins import Loop, margins
+from controlagent.control.plant import Plant
+from controlagent.control.rational import lpad, pade, trim
+from controlagent.control.response import StepResponse
 
 _INF = float("inf")
 #: Most points on the argument-principle contour of a delayed loop (bounds its time and memory).
@@ -203,7 +203,7 @@ def _guarded(fn):  # type: ignore[no-untyped-def]
 
 
 @_guarded
-def evaluate(
+def measure(
     plant: Plant, controller: Controller, pade_order: int = 5, stability_margin: float = 0.0
 ) -> Performance:
     """Measure the unity-feedback loop of ``plant`` and ``controller``.
@@ -222,8 +222,8 @@ def evaluate(
     First-order plant with a PI whose zero cancels the pole: ``L = 2/s``, so
     PM = 90 deg, crossover 2 rad/s and Ts = ln(50)/2.
 
-    >>> from controlagent.plant import parse_plant
-    >>> perf = evaluate(parse_plant("1/(s+1)"), Controller.from_coeffs([2, 2], [1, 0]))
+    >>> from controlagent.control.plant import parse_plant
+    >>> perf = measure(parse_plant("1/(s+1)"), Controller.from_coeffs([2, 2], [1, 0]))
     >>> round(perf.phase_margin, 6), round(perf.gain_crossover, 6), round(perf.settling_time, 6)
     (90.0, 2.0, 1.956012)
     """
@@ -284,7 +284,7 @@ def _evaluate(plant: Plant, controller: Controller, pade_order: int, stability_m
 
 def step_response(plant: Plant, controller: Controller, t_end: float) -> StepResponse | None:
     """The closed loop's unit step response over ``[0, t_end]``, also of an unstable loop
-    (:func:`controlagent.response.step_response`); None for an ill-posed loop."""
+    (:func:`controlagent.control.response.step_response`); None for an ill-posed loop."""
     num, char, _ = closed_loop(plant, controller)
     char = trim(char)
     if char.size < 2 or char.size < trim(num).size:
@@ -297,7 +297,7 @@ def _response(plant: Plant, controller: Controller, t_end: float | None = None) 
 
 
 def final_value(plant: Plant, controller: Controller) -> float:
-    """The closed loop's final value for a unit step (:func:`controlagent.response.final_value`)."""
+    """The closed loop's final value for a unit step (:func:`controlagent.control.response.final_value`)."""
     return response.final_value(plant.num, plant.den, controller.num, controller.den)
 
 

@@ -11,9 +11,9 @@ from typing import Sequence
 
 import numpy as np
 
-from controlagent.analysis import Performance
-from controlagent.loopshape import Controller
-from controlagent.requirements import Assessment, Requirements, normalised_errors
+from controlagent.control.evaluator import Performance
+from controlagent.control.loopshape import Controller
+from controlagent.control.requirements import Assessment, Requirements, normalised_errors
 
 
 @dataclass(frozen=True)
@@ -132,11 +132,11 @@ def crossover_order(attempts: Sequence[Attempt], req: Requirements) -> str | Non
     The memory lines again, sorted by ``omega_L`` and cut to that knob: a slow and a fast
     design that bracket the window stand next to each other. None below two designs.
 
-    >>> from controlagent.analysis import evaluate
-    >>> from controlagent.loopshape import loop_shaping
-    >>> from controlagent.plant import parse_plant
+    >>> from controlagent.control.evaluator import measure
+    >>> from controlagent.control.loopshape import loop_shaping
+    >>> from controlagent.control.plant import parse_plant
     >>> g, req = parse_plant("5/(s+2)"), Requirements(60, 0.5, 3.0)
-    >>> crossover_order([Attempt([w, 3.0], evaluate(g, loop_shaping(g, w, 3.0))) for w in (20.0, 0.4, 4.0)], req)
+    >>> crossover_order([Attempt([w, 3.0], measure(g, loop_shaping(g, w, 3.0))) for w in (20.0, 0.4, 4.0)], req)
     'By omega_L: 0.4 slow, 4 ok, 20 fast'
     """
     seen = sorted({(round_to(a.parameter[0], 2), _side(a, req)) for a in attempts

@@ -15,12 +15,12 @@ from typing import Annotated, Optional
 
 import typer
 
-from controlagent import cli_options as opt
-from controlagent.cli_models import models_app
+from controlagent.cli import options as opt
+from controlagent.cli.models import models_app
 from controlagent.finetune.cli import finetune_app
 from controleval.cli import eval_app
-from controlagent.cli_errors import cli_command, fail, set_debug
-from controlagent.outputs import out_dir_arg, prepare_dir
+from controlagent.cli.exit_codes import cli_command, fail, set_debug
+from controlagent.outputs.files import out_dir_arg, prepare_dir
 
 app = typer.Typer(
     help="Design and check feedback controllers with local LLM agents, offline.",
@@ -81,10 +81,10 @@ def evaluate(
 ) -> None:
     """Evaluate one controller on a plant against requirements (the Python computation agent)."""
     from controlagent.api import evaluate as run_eval
-    from controlagent.requirements import requirements
-    from controlagent.loopshape import Controller, loop_shaping
-    from controlagent.plant import parse_plant
-    from controlagent.report import metrics_table
+    from controlagent.control.requirements import requirements
+    from controlagent.control.loopshape import Controller, loop_shaping
+    from controlagent.control.plant import parse_plant
+    from controlagent.outputs.report import metrics_table
 
     g, req = parse_plant(plant), requirements(pm, ts, sse, gm, overshoot)
     if plot is not None:
@@ -105,7 +105,7 @@ def evaluate(
     if as_json:
         typer.echo(json.dumps({**result.to_dict(), "plots": plots}, indent=2))
     else:
-        from controlagent.plant import AGENT_CLASSES
+        from controlagent.control.plant import AGENT_CLASSES
 
         typer.echo(f"plant      G(s) = {g}   [agent {g.agent}: {AGENT_CLASSES[g.agent]}]")
         typer.echo(f"controller K(s) = {k}")
@@ -156,14 +156,16 @@ def design(
     as_json: bool = typer.Option(False, "--json", help="Print one JSON object at the end (progress goes to stderr)."),
 ) -> None:
     """Design a controller with an LLM agent (or the expert engineer), verified by Python."""
-    from controlagent.api import design as run_design
-    from controlagent.report import metrics_table
+    from controlagent.api import run
+    from controlagent.outputs.report import metrics_table
+    from controlagent.request import backend_choice, design_request
 
     say = (lambda m: typer.echo(m, err=True)) if as_json else typer.echo
-    d = run_design(plant, pm=pm, ts=ts, sse=sse, gm=gm, overshoot=overshoot, backend=backend, model=model,
-                   adapter=adapter, base_url=base_url, api_key_env=api_key_env, max_iter=max_iter, seed=seed,
-                   temperature=temperature, compact=compact, protocol=protocol,
-                   route=route, trust_router=trust_router, out=out, progress=say)
+    request = design_request(plant, pm=pm, ts=ts, sse=sse, gm=gm, overshoot=overshoot, max_iter=max_iter, seed=seed,
+                             temperature=temperature, compact=compact, route=route, trust_router=trust_router)
+    choice = backend_choice(backend, protocol=protocol, model=model, adapter=adapter, base_url=base_url,
+                            api_key_env=api_key_env)
+    d = run(request, choice, out=out, progress=say)
     if as_json:
         typer.echo(json.dumps(d.to_dict(), indent=2))
     else:

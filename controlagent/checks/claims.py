@@ -2,7 +2,7 @@
 
 In the paper protocol the model writes the steps that give each knob
 (``PM short: beta_b 2*24 = 48; slow: 2*480 = 960``) and then the knobs themselves. Two
-slips of a small model are checked here, as :mod:`controlagent.arithmetic` checks the
+slips of a small model are checked here, as :mod:`controlagent.checks.arithmetic` checks the
 results of the steps (``docs/design-loop.md``):
 
 * :func:`mismatches`: a knob whose value is not the one its steps give (the steps double
@@ -34,7 +34,7 @@ import math
 import re
 from typing import Collection, Sequence
 
-from controlagent.arithmetic import digits
+from controlagent.checks.arithmetic import digits
 
 __all__ = ["claimed", "in_steps", "mismatches", "step_defects", "ungrounded", "wrong_way"]
 
@@ -188,8 +188,8 @@ def wrong_way(text: str, omega: float, moves: Sequence[tuple[float, int]]) -> li
     """The crossover ``omega`` of an answer when it moves against the last measured design.
 
     ``moves`` are the measured designs' crossovers and the way each calls for, in the order
-    measured (:func:`controlagent.memory.crossover_moves`: +1 up, -1 down, 0 neither). A
-    ``between`` step is left to :func:`controlagent.brackets.false_brackets` (its rounded
+    measured (:func:`controlagent.agents.memory.crossover_moves`: +1 up, -1 down, 0 neither). A
+    ``between`` step is left to :func:`controlagent.checks.brackets.false_brackets` (its rounded
     midpoint may land a hair outside a narrow bracket) and a ``start`` step restarts.
 
     >>> wrong_way("fast: 4/2 = 2", 2.0, [(4.0, -1)]), wrong_way("slow: 2*4 = 8", 2.0, [(4.0, 1)])

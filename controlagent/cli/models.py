@@ -7,7 +7,7 @@ from typing import Annotated
 
 import typer
 
-from controlagent.cli_errors import cli_command
+from controlagent.cli.exit_codes import cli_command
 from controlagent.errors import ControlAgentError
 
 models_app = typer.Typer(help="Model registry: list, verify, locate and add GGUF models.", no_args_is_help=True)
@@ -21,8 +21,8 @@ def _size(size: int) -> str:
 @cli_command
 def list_models() -> None:
     """Show the known models: name, kind, size, source and state (* = default)."""
-    from controlagent.config import load_config
-    from controlagent.models import load_registry, package_file, status
+    from controlagent.catalog.config import load_config
+    from controlagent.catalog.models import load_registry, package_file, status
 
     registry = load_registry()
     default = load_config().model or registry.default
@@ -57,7 +57,7 @@ def verify(
     ] = None,
 ) -> None:
     """Hash model files and compare them with the registry; exit 1 on any mismatch."""
-    from controlagent.models import ensure_file, load_registry, status
+    from controlagent.catalog.models import ensure_file, load_registry, status
 
     registry = load_registry()
     entries = [registry.get(name)] if name else sorted(registry.entries.values(), key=lambda e: e.name)
@@ -82,7 +82,7 @@ def verify(
 @cli_command
 def path(name: Annotated[str, typer.Argument(help="Registry name or GGUF path.", metavar="NAME")]) -> None:
     """Print a model's verified file path (assembling it first when needed)."""
-    from controlagent.models import resolve_model
+    from controlagent.catalog.models import resolve_model
 
     typer.echo(str(resolve_model(name).path))
 
@@ -101,7 +101,7 @@ def add(
     replace: Annotated[bool, typer.Option("--replace", help="Overwrite an existing user entry.")] = False,
 ) -> None:
     """Register your own GGUF model or LoRA adapter (hashed now, checked before each use)."""
-    from controlagent.models import add_model
+    from controlagent.catalog.models import add_model
 
     entry = add_model(name, file, chat_template=chat_template, adapter_for=adapter_for, replace=replace)
     what = f"adapter for {entry.base}" if entry.base else "model"

@@ -50,7 +50,7 @@ def false_brackets(text: str, measured: Sequence[tuple[float, int]]) -> list[str
     measured : sequence of (float, int)
         Each measured design's crossover ``omega_L`` and the move its settling time calls
         for: +1 raise ``omega_L`` (too slow), -1 lower it (too fast), 0 neither
-        (:func:`controlagent.memory.direction`).
+        (:func:`controlagent.agents.memory.direction`).
 
     Returns
     -------

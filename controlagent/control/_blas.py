@@ -3,7 +3,7 @@
 The evaluator solves many tiny eigenvalue problems (``np.roots`` of degree 2-12); on
 some machines a threaded OpenBLAS runs those several times slower than a single
 thread. Pinning the whole process at import time would also slow the user's own numpy
-work, so the pin is a context: entered by :func:`controlagent.analysis.evaluate` and the
+work, so the pin is a context: entered by :func:`controlagent.control.evaluator.measure` and the
 design loop, restored when the outermost one leaves. BLAS limits are process-wide, so
 while it is held other threads of the process get one BLAS thread too.
 """

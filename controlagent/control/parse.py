@@ -3,7 +3,7 @@
 User text is never evaluated as code. :class:`Parser` reads expressions such as
 ``8.79*exp(-0.14s)/(s+4)`` into a rational value times a delay; :func:`parse_keyed`
 reads ``num=[..] den=[..] delay=..``. Errors name the problem and the 1-based column.
-:func:`controlagent.plant.parse_plant` turns either into a :class:`~controlagent.plant.Plant`.
+:func:`controlagent.control.plant.parse_plant` turns either into a :class:`~controlagent.control.plant.Plant`.
 """
 
 from __future__ import annotations
@@ -16,8 +16,8 @@ from typing import Any
 import numpy as np
 
 from controlagent.errors import PlantError
-from controlagent.limits import MAX_DEGREE, MAX_NESTING
-from controlagent.rational import trim
+from controlagent.catalog.limits import MAX_DEGREE, MAX_NESTING
+from controlagent.control.rational import trim
 
 _TOKEN = re.compile(
     r"\s*(?:(?P<num>(?:\d+\.?\d*|\.\d+)(?:[eE][+-]?\d+)?)|(?P<name>[A-Za-z_]+)|(?P<op>\*\*|[-+*/^()]))"

@@ -15,9 +15,9 @@ import threading
 from pathlib import Path
 from typing import Any
 
-from controlagent.config import cache_dir
+from controlagent.catalog.config import cache_dir
 from controlagent.errors import ModelError
-from controlagent.gguf_header import GGUFError, describe
+from controlagent.catalog.gguf_header import GGUFError, describe
 
 #: Bytes read at a time when a file is hashed or assembled.
 BLOCK = 1 << 20
@@ -144,7 +144,7 @@ _described: dict[tuple[Any, ...], tuple[str, str | None]] = {}
 
 
 def gguf_kind(path: Path) -> tuple[str, str | None]:
-    """``(kind, architecture)`` from the GGUF metadata of `path` (see :func:`controlagent.gguf_header.describe`)."""
+    """``(kind, architecture)`` from the GGUF metadata of `path` (see :func:`controlagent.catalog.gguf_header.describe`)."""
     try:
         key = _identity(path)
         if key not in _described:

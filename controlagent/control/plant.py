@@ -2,17 +2,17 @@
 
 Engineers type plants the way they write them on paper::
 
-    >>> from controlagent.plant import parse_plant
+    >>> from controlagent.control.plant import parse_plant
     >>> g = parse_plant("8.79*exp(-0.14s)/(s+4)")
     >>> g.num, g.den, g.delay
     ((8.79,), (1.0, 4.0), 0.14)
     >>> g.agent
     5
 
-Parsing (:mod:`controlagent.parse`) is a small recursive-descent parser over rational
+Parsing (:mod:`controlagent.control.parse`) is a small recursive-descent parser over rational
 functions of ``s``; user text is never evaluated as code. Errors name the problem and
 the 1-based column. What plants share with controllers (polynomials, coefficient
-checks, the Padé model) is in :mod:`controlagent.rational`.
+checks, the Padé model) is in :mod:`controlagent.control.rational`.
 """
 
 from __future__ import annotations
@@ -26,9 +26,9 @@ from typing import Any, Sequence
 import numpy as np
 
 from controlagent.errors import PlantError
-from controlagent.limits import MAX_DEGREE, MAX_DELAY, MAX_PLANT_TEXT
-from controlagent.parse import Parser, is_keyed, parse_keyed
-from controlagent.rational import Rational, check_coeffs, check_magnitudes, trim
+from controlagent.catalog.limits import MAX_DEGREE, MAX_DELAY, MAX_PLANT_TEXT
+from controlagent.control.parse import Parser, is_keyed, parse_keyed
+from controlagent.control.rational import Rational, check_coeffs, check_magnitudes, trim
 
 
 #: Agent numbers and the plant class each one designs for (``docs/design-loop.md``).

@@ -2,13 +2,13 @@
 
 The shipped registry (``models/registry.toml``, installed as the package
 ``controlagent.registry``) lists the embedded default model and optional ones; the user
-registry (``models.toml`` in :func:`controlagent.config.config_dir`) adds the user's own
+registry (``models.toml`` in :func:`controlagent.catalog.config.config_dir`) adds the user's own
 GGUF files and LoRA adapters and is merged over it by name.
 
 Every file is checked against its registry sha256 before first use. Hashing a 100 MB
 file takes a while, so a successful check is remembered in ``verified.json`` in the cache
 folder, keyed by path, size and modification time: touching or replacing the file makes
-it be hashed again (:mod:`controlagent.file_checks`).
+it be hashed again (:mod:`controlagent.catalog.file_checks`).
 """
 
 from __future__ import annotations
@@ -27,16 +27,16 @@ from typing import Any
 import tomllib
 
 from controlagent import protocols
-from controlagent.config import cache_dir, config_dir, read_settings_text
+from controlagent.catalog.config import cache_dir, config_dir, read_settings_text
 from controlagent.errors import ModelError
-from controlagent.file_checks import BLOCK, check_gguf, file_sha256, gguf_kind, remember, remembered, sha256_file, verify_file
+from controlagent.catalog.file_checks import BLOCK, check_gguf, file_sha256, gguf_kind, remember, remembered, sha256_file, verify_file
 
 SHIPPED_REGISTRY = "registry.toml"
 USER_REGISTRY = "models.toml"
 KINDS = ("model", "adapter")
 _NAME = re.compile(r"^[A-Za-z0-9][A-Za-z0-9._-]*$")
 
-logger = logging.getLogger("controlagent.models")
+logger = logging.getLogger("controlagent.catalog.models")
 
 
 @dataclass(frozen=True)

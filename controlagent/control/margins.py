@@ -5,7 +5,7 @@ so none is missed near a lightly damped resonance; a grid scan cross-checks); ph
 crossovers of a rational loop are the roots of ``Im(N(jw) conj(D(jw)))``. With a delay
 the phase is ``arg L - w tau`` exactly (:class:`LoopPhase`), and its crossings of -180 deg
 (mod 360) are bracketed on the continuous phase and solved with Brent's method.
-:func:`controlagent.analysis.evaluate` reports what :func:`margins` finds.
+:func:`controlagent.control.evaluator.measure` reports what :func:`margins` finds.
 """
 
 from __future__ import annotations
@@ -19,8 +19,8 @@ from typing import Any
 import numpy as np
 
 from controlagent.errors import EvaluationError
-from controlagent.limits import MAX_DELAY_TURNS
-from controlagent.rational import lpad, trim
+from controlagent.catalog.limits import MAX_DELAY_TURNS
+from controlagent.control.rational import lpad, trim
 
 _INF = float("inf")
 

@@ -1,6 +1,6 @@
 """Plant and controller in state space, closed around unity feedback, and the time scales
-of the closed loop's modes: what :mod:`controlagent.response` (delay-free loops) and
-:mod:`controlagent.method_of_steps` (delayed loops) sample.
+of the closed loop's modes: what :mod:`controlagent.control.response` (delay-free loops) and
+:mod:`controlagent.control.method_of_steps` (delayed loops) sample.
 
 No partial-fraction or modal expansion is used for any value: repeated and clustered
 poles cost nothing. The modes of a rational model of the loop (for a delay, its Padé-5
@@ -16,7 +16,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from controlagent.rational import trim
+from controlagent.control.rational import trim
 
 #: Largest ``h |p|`` for a closed-loop mode ``p`` still alive.
 STEP_RADIANS = 0.05

@@ -8,7 +8,7 @@ exactly at ``omega_L``::
     Kl(s) = (beta_l s + omega_L) / (s + beta_l omega_L)        |Kl(j omega_L)| = 1
     Kp    = ±1 / |G(j omega_L)|
 
->>> from controlagent.plant import parse_plant
+>>> from controlagent.control.plant import parse_plant
 >>> k = loop_shaping(parse_plant("19.95/(s+0.3897)"), omega_l=2.0, beta_b=3.16)
 >>> round(float(abs(k.response(2.0) * parse_plant("19.95/(s+0.3897)").response(2.0))), 12)
 1.0
@@ -23,10 +23,10 @@ from typing import Any, Sequence
 import numpy as np
 
 from controlagent.errors import ControllerError
-from controlagent.limits import MAX_BETA, MAX_DEGREE, MAX_OMEGA, MIN_OMEGA
-from controlagent.parse import Parser
-from controlagent.plant import Plant, as_plant, system_coeffs
-from controlagent.rational import Rational, check_coeffs, trim
+from controlagent.catalog.limits import MAX_BETA, MAX_DEGREE, MAX_OMEGA, MIN_OMEGA
+from controlagent.control.parse import Parser
+from controlagent.control.plant import Plant, as_plant, system_coeffs
+from controlagent.control.rational import Rational, check_coeffs, trim
 
 
 @dataclass(frozen=True)
@@ -92,7 +92,7 @@ def loop_shaping(
     Parameters
     ----------
     plant : Plant
-        Or anything :func:`controlagent.plant.as_plant` accepts (text, ``(num, den)``,
+        Or anything :func:`controlagent.control.plant.as_plant` accepts (text, ``(num, den)``,
         a python-control or scipy system).
     omega_l : float
         Target crossover frequency in rad/s, > 0.

@@ -36,7 +36,7 @@ import json
 from pathlib import Path
 from typing import Any, Iterator
 
-from controlagent.outputs import open_append
+from controlagent.outputs.files import open_append
 
 TRACE_VERSION = 1
 

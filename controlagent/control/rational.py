@@ -1,7 +1,7 @@
 """Rational functions of ``s``: the polynomials, checks and Padé model a plant and a controller share.
 
 Coefficients are highest power first. :class:`Rational` is the base of
-:class:`~controlagent.plant.Plant` and :class:`~controlagent.loopshape.Controller`
+:class:`~controlagent.control.plant.Plant` and :class:`~controlagent.control.loopshape.Controller`
 (frequency response, poles and zeros, a readable form, python-control and scipy
 conversions); :func:`check_coeffs` and :func:`check_magnitudes` refuse what the
 evaluator cannot trust; :func:`pade` models a delay.
@@ -15,7 +15,7 @@ from typing import Any, Iterable, Sequence
 import numpy as np
 
 from controlagent.errors import PlantError
-from controlagent.limits import MAX_COEFF, MIN_COEFF
+from controlagent.catalog.limits import MAX_COEFF, MIN_COEFF
 
 
 def trim(coeffs: np.ndarray) -> np.ndarray:
@@ -88,7 +88,7 @@ class Rational:
     def to_control(self, pade_order: int | None = None) -> Any:
         """A python-control ``TransferFunction`` (a delay needs ``pade_order``: python-control has none).
 
-        >>> from controlagent.plant import parse_plant
+        >>> from controlagent.control.plant import parse_plant
         >>> g = parse_plant("19.95/(s+0.3897)").to_control()
         >>> type(g).__name__, g.num[0][0].tolist(), g.den[0][0].tolist()
         ('TransferFunction', [19.95], [1.0, 0.3897])
@@ -100,7 +100,7 @@ class Rational:
     def to_scipy(self, pade_order: int | None = None) -> Any:
         """A :class:`scipy.signal.TransferFunction` (a delay needs ``pade_order``, as in :meth:`to_control`).
 
-        >>> from controlagent.plant import parse_plant
+        >>> from controlagent.control.plant import parse_plant
         >>> parse_plant("2/(s+1)").to_scipy().den.tolist()
         [1.0, 1.0]
         """

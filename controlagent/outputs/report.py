@@ -7,10 +7,10 @@ from typing import Any
 
 from controlagent.agents.loop import DesignResult
 from controlagent.agents.router import Route
-from controlagent.display import metric_rows
-from controlagent.memory import describe_attempt
-from controlagent.plant import AGENT_CLASSES, Plant
-from controlagent.requirements import Requirements, Verdict
+from controlagent.outputs.display import metric_rows
+from controlagent.agents.memory import describe_attempt
+from controlagent.control.plant import AGENT_CLASSES, Plant
+from controlagent.control.requirements import Requirements, Verdict
 
 
 def metrics_table(perf: Any, verdicts: dict[str, Verdict]) -> str:

@@ -21,13 +21,13 @@ from typing import Any, NamedTuple
 import numpy as np
 from matplotlib.figure import Figure
 
-from controlagent.analysis import Performance, closed_loop, final_value, step_response
-from controlagent.response import SETTLING_BAND
-from controlagent.margins import Loop, LoopPhase
-from controlagent.loopshape import Controller
-from controlagent.outputs import prepare_dir, save_figure
-from controlagent.plant import Plant
-from controlagent.requirements import Requirements
+from controlagent.control.evaluator import Performance, closed_loop, final_value, step_response
+from controlagent.control.response import SETTLING_BAND
+from controlagent.control.margins import Loop, LoopPhase
+from controlagent.control.loopshape import Controller
+from controlagent.outputs.files import prepare_dir, save_figure
+from controlagent.control.plant import Plant
+from controlagent.control.requirements import Requirements
 
 PASS_COLOR, FAIL_COLOR, REQ_COLOR = "tab:green", "tab:red", "tab:orange"
 
@@ -135,7 +135,7 @@ def step_data(plant: Plant, controller: Controller, perf: Performance, req: Requ
               pade_order: int = 5, t: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
     """Closed-loop unit step response ``(t, y)``; an unstable loop's is drawn until it has clearly diverged.
 
-    The samples come from the evaluator's own routine (:mod:`controlagent.response`, the
+    The samples come from the evaluator's own routine (:mod:`controlagent.control.response`, the
     exact delay included); the Padé model of ``pade_order`` only sizes the horizon of an
     unstable loop. Without ``t`` the horizon covers the settling time and the required
     window (stable) or about five growth time constants (unstable).

@@ -14,7 +14,7 @@ from dataclasses import asdict, dataclass
 from collections.abc import Mapping
 from typing import Any
 
-from controlagent.analysis import Performance
+from controlagent.control.evaluator import Performance
 from controlagent.arguments import requirement_arguments
 from controlagent.errors import RequirementsError
 

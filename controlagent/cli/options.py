@@ -6,7 +6,7 @@ from typing import Annotated, Optional
 
 import typer
 
-from controlagent.limits import MAX_ITERATIONS
+from controlagent.catalog.limits import MAX_ITERATIONS
 
 Pm = Annotated[float, typer.Option("--pm", help="Minimum phase margin (deg).")]
 Ts = Annotated[str, typer.Option("--ts", help="Settling-time window MIN:MAX (s).")]

@@ -3,12 +3,12 @@
 Every caller (the evaluator, the plots, the notebook API) takes its step response from
 :func:`step_response` and its settling time, overshoot and rise time from :func:`figures`.
 
-* A **delay-free loop** (:mod:`controlagent.statespace`) is sampled with the matrix
+* A **delay-free loop** (:mod:`controlagent.control.statespace`) is sampled with the matrix
   exponential of ``[[A, b], [0, 0]]``: the reference step is constant, so each sample is
   the exact response, with its exact first and second derivatives; between samples the
   quintic through both (exact to about ``(h |p|)^6 / 46080``, 3e-13 of a live mode)
   locates the band exit, the peak and the level crossings.
-* A **delayed loop** is integrated by the method of steps (:mod:`controlagent.method_of_steps`).
+* A **delayed loop** is integrated by the method of steps (:mod:`controlagent.control.method_of_steps`).
 * **The step follows the loop**: ``h |p| <= STEP_RADIANS`` for every closed-loop mode
   ``p`` still alive, so steps double as the fast modes die.
 * **The run stops when the response is shown settled**: for a delay-free loop, a
@@ -26,10 +26,10 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from controlagent import statespace
-from controlagent.method_of_steps import delayed_step
-from controlagent.rational import trim
-from controlagent.statespace import FeedbackLoop, ModeScales, StateSpace, StepResponse, alive_speed, balance
+from controlagent.control import statespace
+from controlagent.control.method_of_steps import delayed_step
+from controlagent.control.rational import trim
+from controlagent.control.statespace import FeedbackLoop, ModeScales, StateSpace, StepResponse, alive_speed, balance
 
 #: The settling band, a fraction of the final value.
 SETTLING_BAND = 0.02
@@ -178,7 +178,7 @@ def step_response(plant_num: Sequence[float], plant_den: Sequence[float], ctrl_n
     >>> round(f.settling_time, 4), round(f.overshoot, 6)
     (7.5166, 0.0)
     """
-    from controlagent.rational import pade
+    from controlagent.control.rational import pade
 
     pn, pd, kn, kd = (trim(np.atleast_1d(np.asarray(p, float))) for p in (plant_num, plant_den, ctrl_num, ctrl_den))
     final = final_value(pn, pd, kn, kd)

@@ -1,6 +1,6 @@
 """The exact-delay step response of ``G(s) e^{-s tau} K(s)`` by the method of steps.
 
-Plant and controller are one state (:class:`controlagent.statespace.FeedbackLoop`) driven
+Plant and controller are one state (:class:`controlagent.control.statespace.FeedbackLoop`) driven
 by the delayed controller output ``w(t) = u(t - tau)``. Only ``w`` is interpolated (linear
 between samples, a first-order hold; the rest is propagated with matrix exponentials).
 Steps up to one delay read ``w`` from the stored history, one delay interval at a time
@@ -17,8 +17,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from controlagent import statespace
-from controlagent.statespace import FeedbackLoop, ModeScales, StepResponse, alive_speed
+from controlagent.control import statespace
+from controlagent.control.statespace import FeedbackLoop, ModeScales, StepResponse, alive_speed
 
 #: Fewest and most steps per delay at the start of a delayed run.
 MIN_STEPS_PER_DELAY, MAX_STEPS_PER_DELAY = 8, 1024

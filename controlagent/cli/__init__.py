@@ -1,0 +1,1 @@
+"""The ``controlagent`` command line (:mod:`controlagent.cli.app.app` holds the entry point)."""

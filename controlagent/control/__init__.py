@@ -1,0 +1,1 @@
+"""The control math: plants, the controller family, requirements, and the evaluator that measures a loop."""
