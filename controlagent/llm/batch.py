@@ -8,9 +8,8 @@ answer in flight in one ``llama_decode`` (a newly arrived prompt gets steps of i
 
 What each answer depends on is kept to its own request: every slot is a sequence of
 its own in a non-unified KV cache (attention sees only that sequence), every request
-has its own sampler chain seeded by its own seed, built exactly as llama-cpp-python's
-``create_completion`` builds its chain (penalties, grammar, top-k 40, typical 1, top-p
-0.95, min-p 0.05, temperature, a seeded draw).
+has its own sampler (:mod:`controlagent.llm.sampling`: llama-cpp-python's
+``create_completion`` chain, its draw seeded by the request's seed).
 
 The matrix kernels of llama.cpp's CPU backend compute a one-token decode another way
 than a decode of two or more tokens (we measured logits up to 0.6 apart, 3 at the
@@ -35,9 +34,7 @@ from typing import Any
 
 from controlagent.llm.errors import BackendError
 from controlagent.llm.runtime import import_llama_cpp
-
-#: Sampling settings of llama-cpp-python's ``create_completion`` defaults, which the one-at-a-time backend uses.
-TOP_K, TYPICAL_P, TOP_P, MIN_P, PENALTY_LAST_N = 40, 1.0, 0.95, 0.05, 64
+from controlagent.llm.sampling import Sampler, free_sampler, make_sampler, sample
 
 
 @dataclass
@@ -58,7 +55,7 @@ class _Job:
     slot: int
     prompt: list[int]
     max_tokens: int
-    sampler: Any
+    sampler: Sampler
     feed: list[int] = field(default_factory=list)
     out: list[int] = field(default_factory=list)
     text: bytes = b""
@@ -141,27 +138,16 @@ class BatchDecoder:
 
     # ------------------------------------------------------------------ callers
 
-    def sampler(self, grammar: str | None, temperature: float, seed: int) -> Any:
-        """A sampler chain built as ``create_completion`` builds it (the caller owns it until submitted)."""
-        lib = self.lib
-        chain = lib.llama_sampler_chain_init(lib.llama_sampler_chain_default_params())
-        parts = [lib.llama_sampler_init_penalties(self.n_vocab, PENALTY_LAST_N, 1.0, 0.0, 0.0)]
-        if grammar is not None:
-            g = lib.llama_sampler_init_grammar(self.vocab, grammar.encode("utf-8"), b"root")
-            if not g:
-                lib.llama_sampler_free(chain)
-                lib.llama_sampler_free(parts[0])
-                raise BackendError("llama.cpp rejected the answer's grammar")
-            parts.append(g)
-        if temperature == 0.0:
-            parts.append(lib.llama_sampler_init_greedy())
-        else:
-            parts += [lib.llama_sampler_init_top_k(TOP_K), lib.llama_sampler_init_typical(TYPICAL_P, 1),
-                      lib.llama_sampler_init_top_p(TOP_P, 1), lib.llama_sampler_init_min_p(MIN_P, 1),
-                      lib.llama_sampler_init_temp(temperature), lib.llama_sampler_init_dist(seed)]
-        for part in parts:
-            lib.llama_sampler_chain_add(chain, part)
-        return chain
+    def sampler(self, grammar: str | None, temperature: float, seed: int) -> Sampler:
+        """The request's :class:`~controlagent.llm.sampling.Sampler` (the caller owns it until submitted)."""
+        try:
+            return make_sampler(self.lib, self.vocab, self.n_vocab, grammar, temperature, seed)
+        except ValueError as exc:
+            raise BackendError(str(exc)) from None
+
+    def free(self, sampler: Sampler) -> None:
+        """Free a sampler's llama.cpp objects."""
+        free_sampler(self.lib, sampler)
 
     def complete(self, slot: int, prompt: Sequence[int], *, grammar: str | None, temperature: float, seed: int,
                  max_tokens: int) -> Decoded:
@@ -174,10 +160,10 @@ class BatchDecoder:
                    self.sampler(grammar, temperature, seed))
         with self.cond:
             if self.closed is not None:
-                self.lib.llama_sampler_free(job.sampler)
+                self.free(job.sampler)
                 raise BackendError(self.closed)
             if slot in self.busy:
-                self.lib.llama_sampler_free(job.sampler)
+                self.free(job.sampler)
                 raise BackendError(f"slot {slot} already has a request in flight")
             self.busy.add(slot)
             self.pending.append(job)
@@ -281,7 +267,7 @@ class BatchDecoder:
             self.cache[job.slot] += take
             job.feed = job.feed[len(take):]
             if id(job) in logits:
-                self._sampled(job, self.lib.llama_sampler_sample(job.sampler, self.ctx, logits[id(job)]))
+                self._sampled(job, sample(self.lib, self.ctx, self.n_vocab, job.sampler, logits[id(job)]))
 
     def _add(self, token: int, pos: int, seq: int, logits: bool) -> None:
         b = self.batch
@@ -320,7 +306,7 @@ class BatchDecoder:
         if job.done.is_set():
             return
         job.finish, job.error = finish, error
-        self.lib.llama_sampler_free(job.sampler)
+        self.free(job.sampler)
         with self.cond:
             self.busy.discard(job.slot)
         job.done.set()
