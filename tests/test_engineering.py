@@ -6,6 +6,7 @@ import json
 from pathlib import Path
 
 import pytest
+from run_helpers import eval_rows
 
 from controlagent.control.evaluator import measure
 from controlagent.control.loopshape import loop_shaping
@@ -71,17 +72,14 @@ def test_training_families_span_time_scales() -> None:
 
 
 def test_eval_run_on_the_suite_reports_per_family(tmp_path: Path) -> None:
+    out = tmp_path / "eng"
+    rows = eval_rows(out, "--tasks", "engineering", "--method", "expert", "--limit", "1")
+    assert sorted(r["type"] for r in rows) == sorted(FAMILIES)
+    assert json.loads((out / "manifest.json").read_text())["tasks"]["source"] == "builtin:engineering"
     from typer.testing import CliRunner
 
     from controlagent.cli.app import app
 
-    out = tmp_path / "eng"
-    res = CliRunner().invoke(app, ["eval", "run", "--tasks", "engineering", "--method", "expert", "--limit", "1",
-                                   "--out", str(out), "--quiet"])
-    assert res.exit_code == 0, res.output
-    rows = [json.loads(x) for x in (out / "results.jsonl").read_text().splitlines()]
-    assert sorted(r["type"] for r in rows) == sorted(FAMILIES)
-    assert json.loads((out / "manifest.json").read_text())["tasks"]["source"] == "builtin:engineering"
     res = CliRunner().invoke(app, ["eval", "report", str(out)])
     assert res.exit_code == 0, res.output
     text = (out / "report.md").read_text()

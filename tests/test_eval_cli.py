@@ -3,20 +3,17 @@
 import json
 
 import pytest
+from run_helpers import generated_tasks
 from typer.testing import CliRunner
 
 from controleval.cli import eval_app
-from controleval.generate import generate
-from controleval.tasks import save_tasks
 
 runner = CliRunner()
 
 
 @pytest.fixture(scope="module")
 def task_dir(tmp_path_factory):
-    d = tmp_path_factory.mktemp("tasks")
-    save_tasks(generate(0, n=3), d)
-    return d
+    return generated_tasks(tmp_path_factory.mktemp("tasks"), 3)
 
 
 @pytest.fixture(scope="module")

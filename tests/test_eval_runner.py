@@ -10,15 +10,14 @@ import time
 from pathlib import Path
 
 import pytest
+from run_helpers import generated_tasks
 
 from controlagent.control.evaluator import measure
 from controlagent.control.loopshape import Controller
 from controlagent.control.requirements import assess
-from controleval.generate import generate
 from controleval.methods import Row, RunConfig
 from controleval.runner import (LOCK, RESULTS, ResultsFile, RunError, load_task_set, read_manifest, read_results,
                                 run, select_tasks, trace_path)
-from controleval.tasks import save_tasks
 
 TYPES = ["first_order_unstable", "second_order_unstable", "second_order_stable_fast"]
 TRIALS = 2
@@ -27,9 +26,7 @@ ROOT = Path(__file__).resolve().parents[1]
 
 @pytest.fixture(scope="module")
 def task_dir(tmp_path_factory):
-    d = tmp_path_factory.mktemp("tasks")
-    save_tasks(generate(0, n=20), d)
-    return d
+    return generated_tasks(tmp_path_factory.mktemp("tasks"), 20)
 
 
 @pytest.fixture(scope="module")

@@ -2,10 +2,10 @@
 
 from __future__ import annotations
 
-import json
 from pathlib import Path
 
 import pytest
+from run_helpers import eval_rows
 
 from controlagent.control.evaluator import measure
 from controlagent.control.loopshape import loop_shaping
@@ -114,15 +114,7 @@ def test_shipped_set_is_what_build_tasks_writes() -> None:
 
 
 def test_eval_run_tuning_with_simc_end_to_end(tmp_path: Path) -> None:
-    from typer.testing import CliRunner
-
-    from controlagent.cli.app import app
-
-    out = tmp_path / "run"
-    res = CliRunner().invoke(app, ["eval", "run", "--tasks", "tuning", "--method", "simc", "--limit", "1",
-                                   "--out", str(out), "--quiet"])
-    assert res.exit_code == 0, res.output
-    rows = [json.loads(x) for x in (out / "results.jsonl").read_text().splitlines()]
+    rows = eval_rows(tmp_path / "run", "--tasks", "tuning", "--method", "simc", "--limit", "1")
     assert sorted(r["type"] for r in rows) == sorted(FAMILIES)
     assert all(r["success"] and r["method"] == "simc" for r in rows)  # the specs are SIMC's own, met by construction
     assert "tau_c" in rows[0]["parameters"]
