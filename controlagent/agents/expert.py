@@ -40,10 +40,12 @@ from typing import Any, Sequence
 
 from controlagent.agents.bandwidth import (Option, Point, avoid_zones, clamp, find_stall, first_omegas, fresh_crossover,
                                            next_omegas, pm_pad, read_point)
-from controlagent.agents.narration import MAX_DESIGN_CHARS, clip_text, first_text, observe, reach_text, shape_text, sig3
+from controlagent.agents.family_search import measured, search
+from controlagent.agents.narration import (MAX_DESIGN_CHARS, clip_text, first_text, found_rule, found_text, no_design_rule,
+                                           no_design_text, observe, reach_text, shape_text, sig3)
 from controlagent.agents.phase_geometry import (PM_PAD, Facts, Range, feasible_range, is_lead_first, off_axis, plant_facts,
                                                 shape_at, shape_knobs)
-from controlagent.agents.specs import check_agent
+from controlagent.agents.specs import AGENTS, check_agent
 from controlagent.agents.memory import Attempt
 from controlagent.control.plant import Plant
 from controlagent.control.requirements import Requirements
@@ -111,25 +113,28 @@ def _options(f: Facts, history: Sequence[Any]) -> tuple[list[Option], _Plan]:
     return out, _Plan(pts, rng, pad, stall)
 
 
-def candidates(agent: int, plant: Plant, req: Requirements, history: Sequence[Any]) -> tuple[list[Candidate], int]:
+def candidates(agent: int, plant: Plant, req: Requirements, history: Sequence[Any],
+               budget: int | None = None) -> tuple[list[Candidate], int]:
     """The designs each applicable rule gives now, by rising omega_L, and the index of the pick.
 
-    The same rules and sizing as :func:`propose`, so the pick is exactly its answer; the
-    others are the alternatives (another rule of thumb, another move) an engineer weighs.
-    Identical designs are listed once.
+    The same rules and sizing as :func:`propose`, so the pick is exactly its answer (the
+    family search's design, a row of its own, when that answers); the others are the
+    alternatives (another rule of thumb, another move) an engineer weighs. Identical
+    designs are listed once.
     """
     check_agent(agent)
-    options, _ = _options(plant_facts(agent, plant, req), history)
+    options, proposal, extra = _decide(plant_facts(agent, plant, req), history, budget)
     unique: dict[tuple[float, ...], Candidate] = {}
+    if extra is not None:
+        unique[tuple(proposal.parameter)] = extra
     for o in options:
         knobs = shape_knobs(o.shape, o.w)
         unique.setdefault(tuple(knobs), Candidate(o.rule, knobs, o.shape.pm_expected))
     ordered = sorted(unique.values(), key=lambda c: c.parameter)
-    pick = tuple(shape_knobs(options[0].shape, options[0].w))
-    return ordered, [tuple(c.parameter) for c in ordered].index(pick)
+    return ordered, [tuple(c.parameter) for c in ordered].index(tuple(proposal.parameter))
 
 
-def propose(agent: int, plant: Plant, req: Requirements, history: Sequence[Any]) -> Proposal:
+def propose(agent: int, plant: Plant, req: Requirements, history: Sequence[Any], budget: int | None = None) -> Proposal:
     """The next design for ``plant`` under ``req``, given every earlier attempt.
 
     Parameters
@@ -141,6 +146,10 @@ def propose(agent: int, plant: Plant, req: Requirements, history: Sequence[Any])
     history : sequence of Attempt
         Earlier iterations, oldest first (anything with ``parameter``, ``performance``
         and ``assessment`` attributes; invalid answers have ``performance`` None).
+    budget : int, optional
+        Iterations of the loop in all (default: the agent's, :data:`~controlagent.agents.specs.AGENTS`);
+        on the last one, or once the bandwidth search has stalled, the family search answers
+        (:mod:`controlagent.agents.family_search`).
 
     Returns
     -------
@@ -149,8 +158,11 @@ def propose(agent: int, plant: Plant, req: Requirements, history: Sequence[Any])
         digits and inside the loop's bounds. The same inputs give the same proposal.
     """
     check_agent(agent)
-    f = plant_facts(agent, plant, req)
-    options, plan = _options(f, history)
+    return _decide(plant_facts(agent, plant, req), history, budget)[1]
+
+
+def _own(f: Facts, history: Sequence[Any], options: list[Option], plan: _Plan) -> Proposal:
+    """The bandwidth search's answer: the first option, with the text that explains it."""
     pts, rng, pad = plan.pts, plan.rng, plan.pad
     o = options[0]
     knobs = shape_knobs(o.shape, o.w)
@@ -181,3 +193,50 @@ def propose(agent: int, plant: Plant, req: Requirements, history: Sequence[Any])
     text = (f"{observe(f, history[-1])}, so I {move}{extra}; {shape_text(f, o.shape, w)}."
             f"{reach_text(f, rng, o.shape)}")
     return Proposal(clip_text(text), knobs)
+
+
+def _stalled(f: Facts, history: Sequence[Any], option: Option, own: Proposal, budget: int) -> str | None:
+    """Why the bandwidth search counts as stalled or failed now, or None while it goes on.
+
+    Only after a measured reading: on the last iteration of the budget, when the search
+    keeps a crossover because nothing new is left that way, or when its answer would
+    repeat a measured design.
+    """
+    if len(history) >= budget - 1:
+        return "this is the last iteration of the budget"
+    if option.stuck:
+        return "no new crossover that way keeps the margin"
+    if own.parameter in [list(getattr(a, "parameter", []) or []) for a in history]:
+        return "it would repeat a measured design"
+    return None
+
+
+def _decide(f: Facts, history: Sequence[Any], budget: int | None) -> tuple[list[Option], Proposal, Candidate | None]:
+    """The options, the answer, and the family search's row when it answers instead of the bandwidth search.
+
+    The family search (:func:`~controlagent.agents.family_search.search`) answers only
+    once the bandwidth search has stalled (:func:`_stalled`) and its own answer, measured,
+    would not meet the requirements; a run the bandwidth search solves is left as it was.
+    When the search found no design, its closest trade-off answers, once before the last
+    iteration (the bandwidth search goes on after it) and again on the last one.
+    """
+    options, plan = _options(f, history)
+    own = _own(f, history, options, plan)
+    why = _stalled(f, history, options[0], own, AGENTS[f.agent].budget if budget is None else budget) \
+        if plan.pts else None
+    if why is None or measured(f, own.parameter).success:
+        return options, own, None
+    tried = [list(getattr(a, "parameter", []) or []) for a in history]
+    found = search(f, [k for k in tried if k])
+    trial = found.best if found.success else (found.closest or found.best)
+    if trial is None or trial.performance is None:
+        return options, own, None
+    if found.success:
+        text, rule = found_text(f, history[-1], why, trial), found_rule(trial)
+    else:
+        last = why == "this is the last iteration of the budget"
+        if not last and list(trial.knobs) in tried:
+            return options, own, None
+        text, rule = no_design_text(f, history[-1], why, found, trial), no_design_rule(f, found, trial)
+    proposal = Proposal(text, list(trial.knobs))
+    return options, proposal, Candidate(rule, proposal.parameter, trial.performance.phase_margin)

@@ -135,7 +135,12 @@ def current_table(spec: AgentSpec, plant: Plant, req: Requirements, memory: Desi
     """This iteration's design table (rows, the expert's row), or None when the prompt carries none."""
     if not options.table:
         return None
-    return design_table(spec.number, plant, req, memory.attempts)
+    return design_table(spec.number, plant, req, memory.attempts, loop_budget(spec, options))
+
+
+def loop_budget(spec: AgentSpec, options: LoopOptions) -> int:
+    """Iterations the loop runs at most: one without iteration, else ``max_iter`` or the agent's budget."""
+    return 1 if not options.iterate else (options.max_iter or spec.budget)
 
 
 def poles_line(plant: Plant) -> str:
@@ -353,7 +358,7 @@ def run_design(
 def _run_design(plant: Plant, req: Requirements, proposer: Proposer, spec: AgentSpec, options: LoopOptions,
                 trace: TraceWriter | None, task: str | None,
                 on_iteration: Callable[[int, Attempt], None] | None) -> DesignResult:
-    budget = 1 if not options.iterate else (options.max_iter or spec.budget)
+    budget = loop_budget(spec, options)
     memory = DesignMemory(spec.knob_names)
     schema = spec.schema() if options.python_agent else COEFFICIENT_SCHEMA
     start = time.perf_counter()

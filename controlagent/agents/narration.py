@@ -7,9 +7,10 @@ a text is clipped to :data:`MAX_DESIGN_CHARS` at a word.
 from __future__ import annotations
 
 import math
-from typing import Any
+from typing import Any, Sequence
 
 from controlagent.agents.bandwidth import Option
+from controlagent.agents.family_search import Found, Trial
 from controlagent.agents.phase_geometry import CANCEL, Facts, Range, Shape, gm_short, plant_phase_margin, pole_of_first_order
 
 MAX_DESIGN_CHARS = 400
@@ -93,3 +94,55 @@ def first_text(f: Facts, o: Option, rng: Range) -> str:
     elif f.zones and abs(w - w0) > 0.01 * w0:
         why += ", moved off the lightly damped resonance"
     return clip_text(f"{why}; {shape_text(f, shape, w)}.{reach_text(f, rng, shape)}")
+
+
+def knob_text(knobs: Sequence[float]) -> str:
+    """``omega_L = ..., beta_b = ...[, beta_l = ...]`` in three significant digits."""
+    names = ("omega_L", "beta_b", "beta_l")
+    return ", ".join(f"{n} = {sig3(v)}" for n, v in zip(names, knobs) if n != "beta_l" or v > 1.0)
+
+
+def _figures(t: Trial) -> tuple[float, float]:
+    """(settling time, phase margin) of a measured trial; NaN where there is none."""
+    perf = t.performance
+    if perf is None or perf.settling_time is None:
+        return math.nan, math.nan
+    return perf.settling_time, perf.phase_margin
+
+
+def found_rule(t: Trial) -> str:
+    """The design-table rule of a design the family search found, with its measured figures."""
+    ts, pm = _figures(t)
+    return f"{t.origin}, found by the family search: Ts {sig3(ts)} s, PM {pm:.1f} deg"
+
+
+def found_text(f: Facts, a: Any, why: str, t: Trial) -> str:
+    """The design text of a design the family search found: why it ran, the design and its measured figures."""
+    ts, pm = _figures(t)
+    return clip_text(f"{observe(f, a)}, and my bandwidth search has stalled ({why}), so I measured designs across the "
+                     f"family, seeded by classic rules: {t.origin} gives {knob_text(t.knobs)}, measured Ts "
+                     f"{sig3(ts)} s and PM {pm:.1f} deg.")
+
+
+def trade_off(f: Facts, found: Found, t: Trial) -> str:
+    """The closest trade-off in words: the settling time kept at the PM bound, or the most phase found."""
+    ts, pm = _figures(t)
+    pmin = f.req.phase_margin_min
+    if found.closest is None:
+        return f"none keeps PM >= {pmin:.3g} deg; the nearest has PM {pm:.1f} deg and Ts {sig3(ts)} s"
+    which = "fastest" if ts > f.ts_hi else "slowest" if ts < f.ts_lo else "closest"
+    return f"the {which} that keeps PM >= {pmin:.3g} deg settles in {sig3(ts)} s against [{sig3(f.ts_lo)}, {sig3(f.ts_hi)}] s"
+
+
+def no_design_rule(f: Facts, found: Found, t: Trial) -> str:
+    """The design-table rule of the closest trade-off, saying plainly that no design was found."""
+    return (f"no design of this structure meets every requirement ({found.tried} measured by the family search); "
+            f"closest trade-off: {trade_off(f, found, t)}")
+
+
+def no_design_text(f: Facts, a: Any, why: str, found: Found, t: Trial) -> str:
+    """The design text when the family search found no design: said plainly, with the closest trade-off."""
+    return clip_text(f"No design of this structure that I could find meets every requirement: of {found.tried} designs "
+                     f"measured (SIMC seeds, the phase geometry and a search over omega_L, beta_b, beta_l), "
+                     f"{trade_off(f, found, t)}, at {knob_text(t.knobs)}, which I answer as the closest trade-off "
+                     f"({why}). {observe(f, a)}.")

@@ -21,7 +21,7 @@ from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
 
-from controlagent.agents.loop import Answer, DesignContext, LoopOptions
+from controlagent.agents.loop import Answer, DesignContext, LoopOptions, loop_budget
 from controlagent.agents.specs import OMEGA_L
 from controlagent.catalog.config import ConfigError, load_config
 from controlagent.llm.factory import (BUILTIN, BackendInfo, available_backends, backend_info, backend_target, make_backend,
@@ -99,12 +99,14 @@ class RuleProposer:
         start = time.perf_counter()
         spec = context.spec
         teach = True
+        budget = loop_budget(spec, options)
         if options.table and self.rule == "expert":
             rows, pick = context.table or design_table(spec.number, context.plant, context.requirements,
-                                                       context.attempts)
+                                                       context.attempts, budget)
             design, parameter = f"Row {label(pick)}: {rows[pick].rule}.", rows[pick].parameter
         else:
-            p = backend_target(self.rule)(spec.number, context.plant, context.requirements, context.attempts)
+            extra = {"budget": budget} if self.rule == "expert" else {}  # the expert's last resort knows the last iteration
+            p = backend_target(self.rule)(spec.number, context.plant, context.requirements, context.attempts, **extra)
             design, parameter = p.design, p.parameter
         if self.perturb and not context.attempts:
             rng = self._rng(context)

@@ -28,9 +28,10 @@ from controlagent.control.requirements import Requirements
 __all__ = ["Candidate", "design_table", "label", "render_table"]
 
 
-def design_table(agent: int, plant: Plant, req: Requirements, history: Sequence[Any]) -> tuple[list[Candidate], int]:
-    """The rows for this iteration, by rising omega_L, and which one the expert would take."""
-    return candidates(agent, plant, req, history)
+def design_table(agent: int, plant: Plant, req: Requirements, history: Sequence[Any],
+                 budget: int | None = None) -> tuple[list[Candidate], int]:
+    """The rows for this iteration, by rising omega_L, and which one the expert would take (``budget``: the loop's)."""
+    return candidates(agent, plant, req, history, budget)
 
 
 def label(i: int) -> str:
