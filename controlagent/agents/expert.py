@@ -232,7 +232,7 @@ def _decide(f: Facts, history: Sequence[Any], budget: int | None) -> tuple[list[
     if trial is None or trial.performance is None:
         return options, own, None
     if found.success:
-        text, rule = found_text(f, history[-1], why, trial), found_rule(trial)
+        text, rule = found_text(f, history[-1], why, found, trial), found_rule(trial)
     else:
         last = why == "this is the last iteration of the budget"
         if not last and list(trial.knobs) in tried:

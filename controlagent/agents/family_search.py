@@ -70,6 +70,7 @@ class Found:
     best: Trial | None  # a success when there is one, else the smallest miss
     closest: Trial | None  # the design keeping the phase margin whose Ts is nearest the window
     tried: int
+    classic: bool = True  # whether SIMC's rules gave seeds (not outside them: unstable poles, LHP zeros)
 
     @property
     def success(self) -> bool:
@@ -228,7 +229,8 @@ def _closest(trials: list[Trial], req: Requirements) -> Trial | None:
 def run_search(f: Facts, earlier: tuple[tuple[float, ...], ...] = ()) -> Found:
     """Seeds from SIMC, the phase geometry and the ``earlier`` designs, then a pattern search; the first success ends it."""
     judge = _Judge(f)
-    seeds = _classic_seeds(f) + _geometry_seeds(f) + [(k, "an earlier design") for k in earlier]
+    simc = _classic_seeds(f)
+    seeds = simc + _geometry_seeds(f) + [(k, "an earlier design") for k in earlier]
     for knobs, origin in seeds:
         judge(knobs, origin)
         if judge.spent:
@@ -244,7 +246,7 @@ def run_search(f: Facts, earlier: tuple[tuple[float, ...], ...] = ()) -> Found:
     trials = list(judge.trials.values())
     finite = [t for t in trials if math.isfinite(t.miss)]
     best = judge.hit or (min(finite, key=lambda t: t.miss) if finite else None)
-    return Found(best, judge.hit or _closest(trials, f.req), len(trials))
+    return Found(best, judge.hit or _closest(trials, f.req), len(trials), bool(simc))
 
 
 #: Searches kept, by task (the oldest is dropped first).

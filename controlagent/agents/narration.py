@@ -116,11 +116,12 @@ def found_rule(t: Trial) -> str:
     return f"{t.origin}, found by the family search: Ts {sig3(ts)} s, PM {pm:.1f} deg"
 
 
-def found_text(f: Facts, a: Any, why: str, t: Trial) -> str:
+def found_text(f: Facts, a: Any, why: str, found: Found, t: Trial) -> str:
     """The design text of a design the family search found: why it ran, the design and its measured figures."""
     ts, pm = _figures(t)
+    seeds = "classic rules" if found.classic else "the phase geometry and my earlier designs"
     return clip_text(f"{observe(f, a)}, and my bandwidth search has stalled ({why}), so I measured designs across the "
-                     f"family, seeded by classic rules: {t.origin} gives {knob_text(t.knobs)}, measured Ts "
+                     f"family, seeded by {seeds}: {t.origin} gives {knob_text(t.knobs)}, measured Ts "
                      f"{sig3(ts)} s and PM {pm:.1f} deg.")
 
 
@@ -142,7 +143,9 @@ def no_design_rule(f: Facts, found: Found, t: Trial) -> str:
 
 def no_design_text(f: Facts, a: Any, why: str, found: Found, t: Trial) -> str:
     """The design text when the family search found no design: said plainly, with the closest trade-off."""
+    seeds = "SIMC seeds, the phase geometry" if found.classic else "the phase geometry, my earlier designs"
+    knobs = "omega_L, beta_b, beta_l" if f.lead else "omega_L, beta_b"
     return clip_text(f"No design of this structure that I could find meets every requirement: of {found.tried} designs "
-                     f"measured (SIMC seeds, the phase geometry and a search over omega_L, beta_b, beta_l), "
+                     f"measured ({seeds} and a search over {knobs}), "
                      f"{trade_off(f, found, t)}, at {knob_text(t.knobs)}, which I answer as the closest trade-off "
                      f"({why}). {observe(f, a)}.")
