@@ -2,6 +2,7 @@
 
 import math
 from pathlib import Path
+from types import SimpleNamespace
 
 import pytest
 
@@ -238,3 +239,44 @@ def test_fresh_seed_every_type_at_least_98_percent(seed):
     for t, items in generate(seed).items():
         ok = [run_paper(task)[0] for task in items]
         assert sum(ok) >= 0.98 * len(ok), (t, sum(ok))
+
+
+# --------------------------------------------------------------------------- the family search, the last resort
+
+#: A one-second delay cannot settle in 1.5 s: no design of the family meets this window.
+IMPOSSIBLE = (parse_plant("2*exp(-1s)/((s+1)(0.5s+1))"), Requirements(45, 0.1, 1.5, 1e-4))
+
+
+def test_no_design_is_said_plainly_with_the_fastest_design_at_the_pm_bound():
+    plant, req = IMPOSSIBLE
+    result = run_design(plant, req, RuleProposer("expert"), options=LoopOptions(max_iter=4, protocol="paper"))
+    assert not result.success and result.iterations == 4
+    last = result.attempts[-1]
+    assert last.design.startswith("No design of this structure that I could find meets every requirement")
+    assert "the fastest that keeps PM >= 45 deg settles in" in last.design and len(last.design) <= MAX_DESIGN_CHARS
+    assert last.performance.phase_margin >= 45 and last.performance.settling_time > req.settling_time_max
+    kept = [a.performance.settling_time for a in result.attempts
+            if a.performance.stable and a.performance.phase_margin >= 45]
+    assert last.performance.settling_time == min(kept)  # the best trade-off of everything measured
+    # the design table offers the same design as the expert's row, saying the same
+    rows, pick = candidates(plant.agent, plant, req, result.attempts[:-1], budget=4)
+    assert rows[pick].parameter == last.parameter
+    assert rows[pick].rule.startswith("no design of this structure meets every requirement")
+
+
+def test_the_family_search_waits_until_the_bandwidth_search_has_stalled():
+    plant, req = IMPOSSIBLE
+    _, _, attempts = run_expert((plant, req), 2)
+    assert "family" not in propose(plant.agent, plant, req, attempts[:1]).design  # 29 iterations still to go
+    assert propose(plant.agent, plant, req, attempts[:1], budget=2).design.startswith("No design")
+
+
+def test_the_family_search_finds_the_classic_design_the_bandwidth_search_missed():
+    """A SOPDT loop whose PI zero must sit above the crossover (SIMC's tau_I < 1/omega_L): the search's SIMC seed meets it."""
+    plant = parse_plant("4.69155*exp(-0.817166s)/(s^2+3.03263s+2.02019)")
+    req = Requirements(45, 0.648, 9.71, 1e-4)
+    ok, k, attempts = run_paper(SimpleNamespace(plant=plant, requirements=req))
+    assert ok and k == 30
+    assert "seeded by classic rules: SIMC PI" in attempts[-1].design
+    assert attempts[-1].parameter[1] < 1.0  # beta_b < 1: the integral zero above the crossover
+    assert all("family" not in a.design for a in attempts[:-1])

@@ -135,3 +135,35 @@ def test_simc_method_reports_no_design_outside_its_rules() -> None:
     task = load_task_set("engineering").tasks["unstable"][0]
     row = Solver(RunConfig("simc")).solve(task, 0)
     assert not row.success and "unstable pole" in row.reason and row.iterations == 1
+
+
+def test_simc_rules_have_one_implementation_shared_with_the_expert() -> None:
+    from controlagent.agents import classic
+
+    assert simc.reduce is classic.reduce and simc.rules is classic.rules and simc.knobs is classic.knobs
+
+
+def _expert(task):
+    """The expert through the real loop on a task, checked again from scratch."""
+    from controlagent.agents.loop import LoopOptions, run_design
+    from controlagent.agents.proposers import RuleProposer
+
+    result = run_design(task.plant, task.requirements, RuleProposer("expert"), options=LoopOptions())
+    if result.success:
+        perf = measure(task.plant, loop_shaping(task.plant, *result.best.parameter))
+        assert assess(perf, task.requirements).success
+    return result
+
+
+def test_the_expert_meets_every_shipped_tuning_task() -> None:
+    """Every task has a design in the family (SIMC's), and the expert finds one within its budget."""
+    missed = [(family, t.id, r.reason) for family, tasks in load_suite().items() for t in tasks
+              if not (r := _expert(t)).success]
+    assert missed == []
+
+
+def test_the_expert_meets_held_out_draws_of_the_families_it_missed() -> None:
+    """Fresh draws (seed 1) of the families the bandwidth search alone missed: the family search reaches them."""
+    drawn = generate(1, families=("sopdt", "nmp_chain", "lag_resonance"))
+    missed = [(family, t.id, r.reason) for family, tasks in drawn.items() for t in tasks if not (r := _expert(t)).success]
+    assert missed == []
