@@ -105,8 +105,8 @@ class RuleProposer:
                                                        context.attempts, budget)
             design, parameter = f"Row {label(pick)}: {rows[pick].rule}.", rows[pick].parameter
         else:
-            extra = {"budget": budget} if self.rule == "expert" else {}  # the expert's last resort knows the last iteration
-            p = backend_target(self.rule)(spec.number, context.plant, context.requirements, context.attempts, **extra)
+            # every rule is told the loop's budget (the expert's last resort knows the last iteration)
+            p = backend_target(self.rule)(spec.number, context.plant, context.requirements, context.attempts, budget)
             design, parameter = p.design, p.parameter
         if self.perturb and not context.attempts:
             rng = self._rng(context)

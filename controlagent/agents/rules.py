@@ -127,7 +127,7 @@ def _bandwidth(w: float, move: int, plant: Plant, req: Requirements, pts: list[t
     return m, f"{why}: {number(w)}/2 = {number(m)}"
 
 
-def stepwise(agent: int, plant: Plant, req: Requirements, history: Sequence[Any]) -> Proposal:
+def stepwise(agent: int, plant: Plant, req: Requirements, history: Sequence[Any], budget: int | None = None) -> Proposal:
     """The paper-protocol teacher's next design; its ``design`` text shows every step.
 
     Parameters
@@ -138,6 +138,8 @@ def stepwise(agent: int, plant: Plant, req: Requirements, history: Sequence[Any]
     plant, req : Plant, Requirements
     history : sequence of Attempt
         Earlier iterations, oldest first.
+    budget : int, optional
+        The loop's iterations in all; every rule is told it, this one does not use it.
 
     Returns
     -------
@@ -180,8 +182,8 @@ def stepwise(agent: int, plant: Plant, req: Requirements, history: Sequence[Any]
     return Proposal("; ".join(steps), knobs)
 
 
-def hand_rule(agent: int, plant: Plant, req: Requirements, history: Sequence[Any]) -> Proposal:
-    """The crude floor: one significant digit, a fixed shape, ratio rescaling."""
+def hand_rule(agent: int, plant: Plant, req: Requirements, history: Sequence[Any], budget: int | None = None) -> Proposal:
+    """The crude floor: one significant digit, a fixed shape, ratio rescaling (``budget``, as for every rule, unused)."""
     lead = agent in LEAD_AGENTS
     aim = round_to((req.settling_time_min + req.settling_time_max) / 2, 1)
     start = [min(round_to(4 / aim, 1), OMEGA_MAX), 3.0] + ([3.0] if lead else [])

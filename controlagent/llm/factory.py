@@ -90,7 +90,8 @@ def register_backend(name: str, constructor: BackendConstructor | str, *, replac
         The backend name.
     constructor
         A callable ``(config, trace) -> ChatBackend``, or its ``"module:function"`` path
-        (imported on first use); for a rule (``info.rule``), the rule function.
+        (imported on first use); for a rule (``info.rule``), the rule function
+        ``(agent, plant, requirements, history, budget) -> Proposal`` (``budget``: the loop's iterations).
     replace
         Allow replacing an already registered name.
     info
