@@ -19,7 +19,7 @@ from controlagent.control.evaluator import Performance
 from controlagent.control.loopshape import Controller, as_controller
 from controlagent.outcome import Design
 from controlagent.outputs.display import Shown
-from controlagent.request import BackendChoice, DesignRequest
+from controlagent.request import BackendChoice, DesignRequest, backend_choice, design_request
 from controlagent.control.plant import Plant, as_plant
 from controlagent.control.requirements import Assessment, Requirements, Verdict, assess, requirements_from
 
@@ -226,8 +226,6 @@ def design(
     >>> type(d.controller.to_control()).__name__
     'TransferFunction'
     """
-    from controlagent.request import backend_choice, design_request
-
     request = design_request(plant, pm=pm, ts=ts, sse=sse, gm=gm, overshoot=overshoot, delay=delay, max_iter=max_iter,
                              seed=seed, temperature=temperature, compact=compact, route=route, trust_router=trust_router)
     choice = backend_choice(backend, protocol=protocol, model=model, adapter=adapter, base_url=base_url,

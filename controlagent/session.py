@@ -30,7 +30,7 @@ from controlagent.outcome import Design, design_outcome
 from controlagent.catalog.config import ConfigError, load_config
 from controlagent.errors import ControlAgentError
 from controlagent.protocols import DEFAULT, check_protocol
-from controlagent.request import DesignRequest
+from controlagent.request import DesignRequest, design_request
 
 #: The routing choices: ``"computed"`` (from the plant) or ``"llm"`` (ask the model, cross-check).
 ROUTES: tuple[str, ...] = ("computed", "llm")
@@ -203,8 +203,6 @@ class Agent:
         whose ``load_seconds`` is the model load this call paid for (the agent's first
         design reports the initial load, later ones 0 unless the model had to be reloaded).
         """
-        from controlagent.request import design_request
-
         request = design_request(plant, pm=pm, ts=ts, sse=sse, gm=gm, overshoot=overshoot, delay=delay,
                                  max_iter=max_iter, seed=seed, temperature=temperature, compact=compact,
                                  route=route, trust_router=trust_router)

@@ -102,9 +102,7 @@ def miss(perf: Performance | None, req: Requirements) -> float:
     """
     if perf is None or not perf.stable or perf.settling_time is None or not math.isfinite(perf.settling_time):
         return math.inf
-    ts, lo, hi = perf.settling_time, req.settling_time_min, req.settling_time_max
-    out = max(req.phase_margin_min - perf.phase_margin, 0.0) / 10.0
-    out += math.log(ts / hi) if ts > hi else (math.log(lo / ts) if ts < lo else 0.0)
+    out = max(req.phase_margin_min - perf.phase_margin, 0.0) / 10.0 + window_gap(perf, req)
     sse = req.steadystate_error_max
     if sse is not None and perf.steadystate_error is not None and perf.steadystate_error > sse:
         out += 1.0 + math.log10(perf.steadystate_error / max(sse, 1e-300))

@@ -145,10 +145,6 @@ class BatchDecoder:
         except ValueError as exc:
             raise BackendError(str(exc)) from None
 
-    def free(self, sampler: Sampler) -> None:
-        """Free a sampler's llama.cpp objects."""
-        free_sampler(self.lib, sampler)
-
     def complete(self, slot: int, prompt: Sequence[int], *, grammar: str | None, temperature: float, seed: int,
                  max_tokens: int) -> Decoded:
         """Decode one answer to ``prompt`` on ``slot`` (blocks until it is done, beside the other slots')."""
@@ -160,10 +156,10 @@ class BatchDecoder:
                    self.sampler(grammar, temperature, seed))
         with self.cond:
             if self.closed is not None:
-                self.free(job.sampler)
+                free_sampler(self.lib, job.sampler)
                 raise BackendError(self.closed)
             if slot in self.busy:
-                self.free(job.sampler)
+                free_sampler(self.lib, job.sampler)
                 raise BackendError(f"slot {slot} already has a request in flight")
             self.busy.add(slot)
             self.pending.append(job)
@@ -306,7 +302,7 @@ class BatchDecoder:
         if job.done.is_set():
             return
         job.finish, job.error = finish, error
-        self.free(job.sampler)
+        free_sampler(self.lib, job.sampler)
         with self.cond:
             self.busy.discard(job.slot)
         job.done.set()
