@@ -11,7 +11,8 @@ the builtin set, the few misses of the specialist spent nearly half of a run's t
   limit (the model writes only what the checks refuse) without improving.
 
 A loop that is still improving keeps its whole budget. The numbers were chosen on the
-traces of the builtin set (``docs/design-loop.md``).
+traces of the builtin set and of the tuning benchmark, replayed by
+``bench/early_stop.py`` (``docs/design-loop.md``).
 """
 
 from __future__ import annotations
@@ -24,7 +25,7 @@ from controlagent.control.requirements import Requirements, normalised_errors
 #: Designs in a row without a better stable one after which a loop stops (0: never).
 PATIENCE = 6
 #: Iterations in a row resampled to the limit without a better design after which a loop stops (0: never).
-REFUSED = 4
+REFUSED = 3
 #: Relative fall of the error that counts as progress.
 MIN_GAIN = 0.01
 
