@@ -43,8 +43,8 @@ class Scripted:
 
 def test_paper_prompt_holds_plant_facts_memory_and_feedback_but_no_candidate_numbers() -> None:
     proposer = Scripted()
-    result = run_design(HIGHER, REQ, proposer, options=LoopOptions(protocol="paper", compact=True, max_iter=4))
-    assert result.iterations == 4
+    result = run_design(HIGHER, REQ, proposer, options=LoopOptions(protocol="paper", compact=True, max_iter=5))
+    assert result.iterations == 5  # the second design puts the zero on the lag at -2, at the first's crossover
     later = proposer.prompts[-1]
     assert "Poles: -2, -1±4.9j" in later and "Need: stable, PM >= 45 deg, Ts in [0.5, 6] s" in later
     assert "#1 [2, 3, 3] PM 0.36 deg short, Ts 460 s slow" in later and "Last design:" in later

@@ -14,6 +14,7 @@ from controlagent.control.requirements import Requirements
 from controlagent.checks.claims import claimed, mismatches, step_defects, ungrounded, wrong_way
 from controleval.engineering import training_tasks
 from controleval.generate import generate
+from controleval.tuning import training_tasks as tuning_tasks
 
 NAMES = ("omega_L", "beta_b", "beta_l")
 
@@ -39,6 +40,7 @@ class Checked:
 def test_the_teacher_passes_every_check_of_its_own_steps() -> None:
     tasks = [t for ts in generate(1012, 3).values() for t in ts]
     tasks += [t for ts in training_tasks(1012, 2).values() for t in ts]
+    tasks += [t for ts in tuning_tasks(1012, 2).values() for t in ts]  # the pole-zero steps among them
     teacher = Checked()
     for t in tasks:
         run_design(t.plant, t.requirements, teacher, options=LoopOptions(protocol="paper", compact=True))

@@ -6,8 +6,11 @@
   ``omega_L`` until a slow and a fast design bracket the window, then the middle of the
   bracket; a short phase margin doubles the lead (then the PI shape, then moves
   ``omega_L``: down around a stable plant, up around an unstable one); a stable plant
-  that went unstable twice gets pure integral action. Numbers carry two significant
-  digits.
+  that went unstable twice gets pure integral action. Where a faster crossover runs out
+  of phase before the response is fast enough (a slow design short of phase, or two
+  unstable ones above a slow one), the PI zero goes on the plant's slowest lag
+  (``beta_b = omega_L/pole``, no lead: SIMC's integral time) and from then on only the
+  crossover moves, the zero kept on the pole. Numbers carry two significant digits.
 * :func:`hand_rule` is the floor a model must clear: ``omega_L = 4/Ts`` for a settling
   time in the middle of the window, ``beta_b = 3`` (and ``beta_l = 3``), double
   ``beta_b`` (``beta_l`` on the lead agents) when the phase margin is short, rescale ``omega_L`` by the measured-to-
@@ -26,6 +29,7 @@ measured memory); they are pure functions of it. See ``docs/protocols.md``.
 
 from __future__ import annotations
 
+import math
 from typing import Any, Sequence
 
 from controlagent.agents.expert import Proposal
@@ -45,7 +49,7 @@ BACK_OFF = 0.7  # omega_L factor when the phase margin is short and the shape is
 STEP_CONSTANTS = (2.0, FIRST, BACK_OFF)
 #: Every word :func:`stepwise` writes besides the knob names: a text of only these is in its steps.
 STEP_WORDS = frozenset({"start", "again", "slow", "fast", "between", "and", "unstable", "twice", "pure",
-                        "integral", "PM", "short", "keep", "at", "most", "least"})
+                        "integral", "PM", "short", "keep", "at", "most", "least", "pole"})
 
 
 def verdict(perf: Any, req: Requirements, plant: Plant) -> int:
@@ -92,8 +96,8 @@ def _unstable_run(history: Sequence[Any]) -> int:
     return n
 
 
-def _middle(a: float, b: float) -> tuple[float, str]:
-    """The middle of a bracket, the sum written out first.
+def _middle(a: float, b: float, why: str | None = None) -> tuple[float, str]:
+    """The middle of a bracket, the sum written out first (after ``why``, else ``between a and b``).
 
     Two significant digits, or more when two would land back on an end of the bracket
     (``between 4.5 and 4.6``: 4.55, not 4.5 again).
@@ -104,7 +108,8 @@ def _middle(a: float, b: float) -> tuple[float, str]:
         if m not in (round_to(a, 4), round_to(b, 4)):
             break
         m = round_to(total / 2, digits)
-    return m, f"between {number(a)} and {number(b)}: {number(a)}+{number(b)} = {number(total)}; /2 = {number(m)}"
+    head = f"between {number(a)} and {number(b)}" if why is None else why
+    return m, f"{head}: {number(a)}+{number(b)} = {number(total)}; /2 = {number(m)}"
 
 
 def _bandwidth(w: float, move: int, plant: Plant, req: Requirements, pts: list[tuple[list[float], Any]],
@@ -125,6 +130,88 @@ def _bandwidth(w: float, move: int, plant: Plant, req: Requirements, pts: list[t
         return _middle(max(below), min(above))
     m = round_to(w / 2, 2)
     return m, f"{why}: {number(w)}/2 = {number(m)}"
+
+
+def slowest_lag(plant: Plant) -> float | None:
+    """Decay rate of a stable plant's slowest lag, to two digits as its poles line shows it; else None.
+
+    A lag is a real pole or a pair damped enough to act as one (imaginary part below the
+    real part: a repeated real pole comes out of the root finder as such a pair); a
+    lightly damped pair is a resonance, not a lag.
+
+    >>> from controlagent.control.plant import parse_plant
+    >>> slowest_lag(parse_plant("1/((s+2)*(s+0.5))")), slowest_lag(parse_plant("1/((s+1)*(s^2+0.2*s+4))"))
+    (0.5, 1.0)
+    """
+    if not plant.is_stable:
+        return None
+    rates = [-p.real for p in plant.poles if p.real < 0 and abs(p.imag) < -p.real]
+    return round_to(min(rates), 2) if rates else None
+
+
+#: The PI shapes of the pole-zero steps lie below this ``beta_b`` (the zero above a third of the
+#: crossover), where no other step goes: they start at 3 and only double, or drop to 0.
+POLE_SHAPE_BELOW = 3.0
+
+
+def _on_pole(knobs: Sequence[float], pole: float, lead: bool) -> bool:
+    """Whether a design has its PI zero on the slowest lag (``beta_b = omega_L/pole`` below 3) and no lead."""
+    return (0 < knobs[1] < POLE_SHAPE_BELOW and math.isclose(knobs[1], round_to(knobs[0] / pole, 2), rel_tol=1e-9)
+            and (not lead or knobs[2] == 1.0))
+
+
+def _pole_design(head: str, w: float, pole: float, lead: bool) -> Proposal:
+    """The design with crossover ``w`` and its PI zero on the slowest lag, the division written out."""
+    bb = round_to(w / pole, 2)
+    text = f"pole {number(pole)}: {head}; beta_b {number(w)}/{number(pole)} = {number(bb)}"
+    return Proposal(text + (", beta_l 1" if lead else ""), [w, bb] + ([1.0] if lead else []))
+
+
+def _onto_pole(why: str, w: float, pole: float, lead: bool) -> Proposal:
+    """The first design on the slowest lag: at crossover ``w``, or at twice the pole where ``w`` is above 3 times it."""
+    if round_to(w / pole, 2) < POLE_SHAPE_BELOW:
+        return _pole_design(why, w, pole, lead)
+    w = round_to(2 * pole, 2)
+    return _pole_design(f"{why}: 2*{number(pole)} = {number(w)}", w, pole, lead)
+
+
+def _on_pole_step(plant: Plant, req: Requirements, pts: list[tuple[list[float], Any]], pole: float,
+                  lead: bool) -> Proposal:
+    """The next design on the slowest lag: the crossover alone moves, the zero stays on the pole.
+
+    On this shape a lower crossover buys phase, so a loop that is unstable or short of
+    phase is as much too fast as one that settles too soon: the crossover moves to the
+    middle between the nearest designs on the pole that were too slow (phase held) and
+    too fast (any of the three), or doubles, halves (``0.7*`` when only the phase is short)
+    where one side has none yet.
+    """
+    knobs, perf = pts[-1]
+    w = knobs[0]
+    mode = [(k[0], q) for k, q in pts if _on_pole(k, pole, lead)]
+
+    def limited(q: Any) -> bool:
+        return not q.stable or q.phase_margin < req.phase_margin_min
+
+    slow = [x for x, q in mode if not limited(q) and verdict(q, req, plant) > 0]
+    fast = [x for x, q in mode if limited(q) or verdict(q, req, plant) < 0]
+    move = -1 if limited(perf) else verdict(perf, req, plant)
+    why = "unstable" if not perf.stable else "PM short" if limited(perf) else "slow" if move > 0 else "fast"
+    if move == 0:
+        return _pole_design("keep", w, pole, lead)
+    if move > 0:
+        above = [x for x in fast if x > w]
+        new, text = _middle(w, min(above), why) if above else _capped(round_to(2 * w, 2), f"{why}: 2*{number(w)}")
+    else:
+        below = [x for x in slow if x < w]
+        if below:
+            new, text = _middle(max(below), w, why)
+        elif why == "PM short":
+            new = round_to(BACK_OFF * w, 2)
+            text = f"{why}: 0.7*{number(w)} = {number(new)}"
+        else:
+            new = round_to(w / 2, 2)
+            text = f"{why}: {number(w)}/2 = {number(new)}"
+    return _pole_design(text, new, pole, lead)
 
 
 def stepwise(agent: int, plant: Plant, req: Requirements, history: Sequence[Any], budget: int | None = None) -> Proposal:
@@ -154,6 +241,17 @@ def stepwise(agent: int, plant: Plant, req: Requirements, history: Sequence[Any]
     knobs, perf = pts[-1]
     knobs = knobs[:3 if lead else 2]
     steps: list[str] = []
+    pole = slowest_lag(plant)
+    if pole is not None:
+        if _on_pole(knobs, pole, lead):
+            return _on_pole_step(plant, req, pts, pole, lead)
+        slow_held = any(q.stable and q.phase_margin >= req.phase_margin_min and verdict(q, req, plant) > 0
+                        for _, q in pts)
+        why = ("PM short and slow" if perf.stable and perf.phase_margin < req.phase_margin_min
+               and verdict(perf, req, plant) > 0 else "unstable twice" if _unstable_run(history) >= 2 and slow_held
+               else None)
+        if why is not None:
+            return _onto_pole(why, knobs[0], pole, lead)
     if plant.is_stable and _unstable_run(history) >= 2 and (knobs[1] > 0 or (lead and knobs[2] > 1)):
         knobs[1:] = [0.0] + ([1.0] if lead else [])
         return Proposal("unstable twice: pure integral, " + ("beta_b 0, beta_l 1" if lead else "beta_b 0"), knobs)

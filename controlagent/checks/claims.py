@@ -51,7 +51,8 @@ _CHAINED = re.compile(r"=\s*" + _NUM + r"\s*;\s*[*/]\s*" + _NUM + r"\s*=")
 _RESULT = re.compile(r"=\s*" + _NUM)
 _SHOWN = re.compile(r"(?<![\w.])(\d+(?:\.\d+)?(?:[eE][-+]?\d+)?)")
 _WORD = re.compile(r"[A-Za-z_]+")
-_NOT_JUDGED_WAY = re.compile(r"\b(between|start)\b")  # a bracket is judged as one; a start restarts
+# A bracket is judged as one; a start restarts; on the pole-zero shape a lower crossover buys phase.
+_NOT_JUDGED_WAY = re.compile(r"\b(between|start|pole)\b")
 
 
 def in_steps(text: str, words: Collection[str]) -> bool:
@@ -190,7 +191,9 @@ def wrong_way(text: str, omega: float, moves: Sequence[tuple[float, int]]) -> li
     ``moves`` are the measured designs' crossovers and the way each calls for, in the order
     measured (:func:`controlagent.agents.memory.crossover_moves`: +1 up, -1 down, 0 neither). A
     ``between`` step is left to :func:`controlagent.checks.brackets.false_brackets` (its rounded
-    midpoint may land a hair outside a narrow bracket) and a ``start`` step restarts.
+    midpoint may land a hair outside a narrow bracket), a ``start`` step restarts, and a
+    ``pole`` step (the PI zero on the slowest lag, :func:`controlagent.agents.rules.stepwise`)
+    lowers a slow design's crossover when its phase margin is short.
 
     >>> wrong_way("fast: 4/2 = 2", 2.0, [(4.0, -1)]), wrong_way("slow: 2*4 = 8", 2.0, [(4.0, 1)])
     ([], ['omega_L 2 below 4, whose loop calls for a higher one'])
