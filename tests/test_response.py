@@ -243,3 +243,27 @@ def test_a_run_out_of_steps_is_unknown_not_never_settles(monkeypatch):
     assert not verdict.ok and "unknown" in verdict.message and "never settles" not in verdict.message
     # a design loop steers by no figure it does not have: the unmeasured design calls for no move
     assert crossover_moves([Attempt(parameter=[1.0, 2.0], performance=perf)], Requirements(30, 1, 20), True) == []
+
+
+def _quiet_by_rereading(ts: list[np.ndarray], ys: list[np.ndarray], final: float, band: float) -> bool:
+    """The definition: the last quarter of the samples so far stays within half the band."""
+    t, y = np.concatenate(ts), np.concatenate(ys)
+    return bool(np.max(np.abs(y[t >= 0.75 * t[-1]] - final)) < 0.5 * band * abs(final))
+
+
+@settings(max_examples=60, deadline=None)
+@given(st.lists(st.tuples(st.floats(0.01, 10.0), st.floats(-3.0, 3.0), st.floats(0.0, 0.05)), min_size=1, max_size=40),
+       st.sampled_from([1.0, -0.5, 0.0]))
+def test_the_quiet_tail_kept_chunk_by_chunk_answers_as_rereading_every_sample(chunks, final) -> None:
+    from controlagent.control.response import _QuietTail
+
+    watch, ts, ys, t0 = _QuietTail(final, 0.02), [], [], 0.0
+    rng = np.random.default_rng(len(chunks))
+    for h, level, noise in chunks:  # chunks of 8 samples at step h, at some level around the final value
+        t = t0 + h * np.arange(8)
+        y = final + level * np.exp(-t / 20.0) + noise * rng.standard_normal(8)
+        ts.append(t)
+        ys.append(y)
+        watch.add(t, y)
+        assert watch.quiet() == _quiet_by_rereading(ts, ys, final, 0.02)
+        t0 = t[-1] + h

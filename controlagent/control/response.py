@@ -21,6 +21,7 @@ Every caller (the evaluator, the plots, the notebook API) takes its step respons
 from __future__ import annotations
 
 import math
+from collections import deque
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 
@@ -73,6 +74,7 @@ def _rational(loop: FeedbackLoop, model: ModeScales, band: float, t_end: float |
     peak = -math.inf
     sgn = 1.0 if final >= 0 else -1.0
     settled, reason = False, ""
+    tail = _QuietTail(final, band)
     while True:
         speed = alive_speed(lives, t)
         want = statespace.STEP_RADIANS / speed if speed > 0 else h0 * 2.0 ** 60
@@ -87,6 +89,7 @@ def _rational(loop: FeedbackLoop, model: ModeScales, band: float, t_end: float |
         y, dy, d2y = rows @ z
         ts.append(t + h * np.arange(_CHUNK))
         ys.append(y)
+        tail.add(ts[-1], y)
         dys.append(dy)
         d2ys.append(d2y)
         peak = max(peak, float(np.max(sgn * y)))
@@ -102,7 +105,7 @@ def _rational(loop: FeedbackLoop, model: ModeScales, band: float, t_end: float |
             if rest < band_amp and rest <= max(peak - abs(final), 1e-3 * band_amp):
                 settled = True
                 break
-        elif t >= max((life for life, _ in lives), default=0.0) and _quiet_tail(ts, ys, final, band):
+        elif t >= max((life for life, _ in lives), default=0.0) and tail.quiet():
             settled = True
             break
         if count >= statespace.MAX_STEPS:
@@ -153,11 +156,40 @@ def _lyapunov_bound(a: np.ndarray, b: np.ndarray, c: np.ndarray) -> Callable[[np
     return bound
 
 
-def _quiet_tail(ts: list[np.ndarray], ys: list[np.ndarray], final: float, band: float) -> bool:
-    """The last quarter of the run stays within half the band."""
-    t, y = np.concatenate(ts), np.concatenate(ys)
-    tail = t >= 0.75 * t[-1]
-    return bool(np.max(np.abs(y[tail] - final)) < 0.5 * band * abs(final))
+class _QuietTail:
+    """Whether the last quarter of a run so far stays within half the band around ``final``.
+
+    Asked after every chunk of samples; it keeps each chunk's largest distance from
+    ``final`` in a sliding-window maximum, so a question costs one chunk's work rather than
+    the whole run's (a run of millions of samples took minutes when each question
+    re-read every sample).
+    """
+
+    def __init__(self, final: float, band: float) -> None:
+        self.final, self.limit = final, 0.5 * band * abs(final)
+        self.times: list[np.ndarray] = []
+        self.devs: list[np.ndarray] = []
+        self.maxes: deque[tuple[int, float]] = deque()  # (chunk, its largest distance), decreasing
+        self.first = 0  # the chunk holding the start of the last quarter
+
+    def add(self, t: np.ndarray, y: np.ndarray) -> None:
+        dev = np.abs(y - self.final)
+        i, m = len(self.times), float(np.max(dev))
+        self.times.append(t)
+        self.devs.append(dev)
+        while self.maxes and self.maxes[-1][1] <= m:
+            self.maxes.pop()
+        self.maxes.append((i, m))
+
+    def quiet(self) -> bool:
+        cut = 0.75 * float(self.times[-1][-1])
+        while self.times[self.first][-1] < cut:
+            self.first += 1
+        while self.maxes and self.maxes[0][0] <= self.first:
+            self.maxes.popleft()
+        later = self.maxes[0][1] if self.maxes else -math.inf
+        edge = float(np.max(self.devs[self.first][self.times[self.first] >= cut]))
+        return max(later, edge) < self.limit
 
 
 # --------------------------------------------------------------------------- entry points
