@@ -14,7 +14,6 @@ It reads the runs' ``traces/`` and writes nothing.
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 from collections import Counter
 from pathlib import Path
@@ -26,35 +25,34 @@ from controlagent.agents.loop import MAX_RESAMPLES  # noqa: E402
 from controlagent.agents.memory import Attempt  # noqa: E402
 from controlagent.agents.stall import Stall  # noqa: E402
 from controlagent.control.requirements import Requirements  # noqa: E402
-
-
-def _records(path: Path) -> list[dict]:
-    return [json.loads(line) for line in path.read_text().splitlines() if line.strip()]
+from controlagent.outputs.trace_file import read_trace  # noqa: E402
 
 
 def replay(trace: Path, patience: int, refused: int) -> tuple[bool, bool, int, int]:
     """(solved as run, solved with the rules, model calls as run, model calls with the rules) of one trace."""
-    records = _records(trace)
-    req = Requirements.from_dict(records[0]["requirements"])
+    records = list(read_trace(trace))
+    task = next((r for r in records if r.get("kind") == "task"), None)
+    if task is None:
+        return False, False, 0, 0
+    req = Requirements.from_dict(task["requirements"])
     asked = Counter(r["iteration"] for r in records if r.get("kind") == "resample")
-    stall, calls, kept, solved, stopped = Stall(patience, refused), 0, 0, False, False
+    stall, calls, kept, as_run, solved, stopped = Stall(patience, refused), 0, 0, False, False, False
     for r in records:
         if r.get("kind") != "iteration":
             continue
         calls += 1 + asked[r["iteration"]]
+        as_run = as_run or bool(r.get("success"))
         if stopped:
             continue
         kept += 1 + asked[r["iteration"]]
+        if r.get("success"):
+            solved = stopped = True
+            continue
         m = r.get("metrics")
         perf = None if m is None else SimpleNamespace(stable=m["stable"], settling_time=m["settling_time"],
                                                       phase_margin=m["phase_margin"])
-        if r.get("success"):
-            solved = True
-            stopped = True
-            continue
         stall.add(Attempt(list(r.get("parameter") or []), perf), req, asked[r["iteration"]] >= MAX_RESAMPLES)
         stopped = stall.reason() is not None
-    as_run = any(r.get("success") for r in records if r.get("kind") == "iteration")
     return as_run, solved, calls, kept
 
 

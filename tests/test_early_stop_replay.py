@@ -9,6 +9,7 @@ from pathlib import Path
 import pytest
 
 from controlagent.agents.loop import MAX_RESAMPLES
+from controlagent.outputs.trace_file import TRACE_VERSION
 
 _BENCH = importlib.util.spec_from_file_location("early_stop", Path(__file__).parents[1] / "bench" / "early_stop.py")
 early_stop = importlib.util.module_from_spec(_BENCH)
@@ -28,7 +29,7 @@ def _trace(path: Path, exhausted: int, solved_at: int | None) -> Path:
         metrics = {"stable": True, "settling_time": 1.5 if ok else 5.0, "phase_margin": 60.0}
         records.append({"kind": "iteration", "iteration": k, "parameter": [1.0, 3.0], "metrics": metrics,
                         "success": ok})
-    path.write_text("".join(json.dumps(r) + "\n" for r in records))
+    path.write_text("".join(json.dumps({"trace_version": TRACE_VERSION, **r}) + "\n" for r in records))
     return path
 
 
